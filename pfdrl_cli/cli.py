@@ -1,0 +1,103 @@
+"""The `pfdrl` command line: thin wrappers that parse, validate, call the library, render.
+
+Exit codes (DESIGN.md section 1): 0 success, 2 usage error, 1 runtime failure; always one clear
+line on stderr, never a traceback unless `--debug`. Each command lives in
+`pfdrl_cli/commands/<name>.py`; torch is imported only inside the commands that need it.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import traceback
+
+import typer
+
+try:  # typer >= 0.26 vendors click as typer._click
+    from typer import _click as click
+except ImportError:  # pragma: no cover
+    import click  # type: ignore[no-redef]
+
+from pfdrl_cli import __version__
+from pfdrl_cli.errors import PfdrlError
+
+app = typer.Typer(
+    name="pfdrl",
+    help="Train, compare and replay multi-UAV trajectory policies (PF-MADDPG) with replayable MCAP logs.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+
+_DEBUG = False
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"pfdrl {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks on errors."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+) -> None:
+    global _DEBUG
+    _DEBUG = debug or _DEBUG
+
+
+def _register() -> None:
+    from pfdrl_cli.commands import register_all
+
+    register_all(app)
+
+
+def _fail(message: str, code: int) -> int:
+    prog = "pfdrl"
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns (and exits with) the process exit code."""
+    global _DEBUG
+    args = list(sys.argv[1:] if argv is None else argv)
+    _DEBUG = "--debug" in args or os.environ.get("PFDRL_DEBUG") == "1"
+    _register()
+    try:
+        app(args=args, prog_name="pfdrl", standalone_mode=False)
+        code = 0
+    except typer.Exit as e:
+        code = e.exit_code
+    except typer.Abort:
+        code = _fail("aborted", 130)
+    except click.exceptions.ClickException as e:  # bad option value, missing argument, unknown command
+        if _DEBUG:
+            traceback.print_exc()
+        msg = e.format_message().replace("\n", " ").strip()
+        ctx = getattr(e, "ctx", None)
+        where = f"{ctx.command_path}: " if ctx is not None and ctx.command_path != "pfdrl" else ""
+        code = _fail(f"{where}{msg}", e.exit_code)
+    except PfdrlError as e:
+        if _DEBUG:
+            traceback.print_exc()
+        code = _fail(str(e), e.exit_code)
+    except KeyboardInterrupt:
+        code = _fail("interrupted", 130)
+    except BrokenPipeError:
+        code = 0
+    except Exception as e:  # a bug, not a user mistake: still one line unless --debug
+        if _DEBUG:
+            traceback.print_exc()
+            code = 1
+        else:
+            code = _fail(f"internal error: {type(e).__name__}: {e} (run with --debug for the traceback)", 1)
+    if argv is None:
+        sys.exit(code)
+    return code
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
