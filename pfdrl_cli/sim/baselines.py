@@ -15,10 +15,10 @@ from pfdrl_cli.sim.scenario import Scenario
 Policy = Callable[[np.ndarray, Scenario, np.random.Generator], np.ndarray]
 
 # Cruise speed of `nearest` as a fraction of v_max. Eq 4 makes flight energy grow with v^2:
-# at full speed it costs as much reward (kappa v_max^2 / e_max ~ 1) as a perfect rate earns, so
-# a cost-blind heuristic loses to hovering. 0.3 v_max costs 0.09 per slot; measured on paper-45
-# (docs/model.md) it beats `hover` and faster or slower cruise speeds.
-NEAREST_SPEED_FRAC = 0.3
+# at full speed it costs as much reward (kappa v_max^2 / e_max ~ 1) as a perfect rate earns.
+# Measured on paper-45 (docs/model.md): mean return 190.1 / 191.9 / 192.5 / 192.2 / 189.2 /
+# 184.9 at 0.05 / 0.1 / 0.2 / 0.3 / 0.5 / 1.0 v_max, so 0.2 it is.
+NEAREST_SPEED_FRAC = 0.2
 
 
 def random_policy(obs: np.ndarray, sc: Scenario, rng: np.random.Generator) -> np.ndarray:

@@ -29,7 +29,8 @@ def spawn_env_seeds(seed_seq: np.random.SeedSequence, count: int) -> np.ndarray:
 def draw_episode(sc: Scenario, env_seed: int) -> dict[str, np.ndarray]:
     """All randomness of one episode from its own seed: initial users and their motion.
 
-    Returns user_xy [M, 2], angle [T, M], speed_mps [T, M], home [M] (hotspot index or -1).
+    Returns user_xy [M, 2], speed_mps [T, M], step_m [T, M, 2] (the random walk's displacement
+    per slot), home [M] (hotspot index or -1).
     """
     rng = np.random.default_rng(int(env_seed))
     M, T, L = sc.num_users, sc.episode_slots, sc.area_m
@@ -51,7 +52,8 @@ def draw_episode(sc: Scenario, env_seed: int) -> dict[str, np.ndarray]:
         speed_scale = np.where(in_hot, 1.0 + sc.heterogeneity * (scale - 1.0), 1.0)
     angle = rng.uniform(0.0, 2.0 * np.pi, size=(T, M))
     speed = rng.uniform(0.0, 1.0, size=(T, M)) * (sc.user_speed_max_mps * speed_scale)[None, :]
-    return {"user_xy": uniform_xy, "angle": angle, "speed_mps": speed, "home": home}
+    step = ph.user_steps(angle, speed, sc.slot_s)
+    return {"user_xy": uniform_xy, "speed_mps": speed, "step_m": step, "home": home}
 
 
 class UavMecEnv:
@@ -66,8 +68,8 @@ class UavMecEnv:
         self.env_seeds = np.zeros(self.num_envs, dtype=np.int64)
         self._uav_xy = np.zeros((self.num_envs, scenario.num_uavs, 2))
         self._user_xy = np.zeros((self.num_envs, scenario.num_users, 2))
-        self._angle = np.zeros((self.num_envs, scenario.episode_slots, scenario.num_users))
-        self._speed = np.zeros_like(self._angle)
+        self._speed = np.zeros((self.num_envs, scenario.episode_slots, scenario.num_users))
+        self._user_step = np.zeros((self.num_envs, scenario.episode_slots, scenario.num_users, 2))
         self.home = np.full((self.num_envs, scenario.num_users), -1, dtype=np.int64)
         self._needs_reset = True
 
@@ -110,8 +112,8 @@ class UavMecEnv:
         for e, s in enumerate(seeds):  # per-episode draws happen once here, never in step
             ep = draw_episode(self.scenario, int(s))
             self._user_xy[e] = ep["user_xy"]
-            self._angle[e] = ep["angle"]
             self._speed[e] = ep["speed_mps"]
+            self._user_step[e] = ep["step_m"]
             self.home[e] = ep["home"]
         self._uav_xy[:] = ph.initial_uav_xy(self.scenario)[None]
         self.t = 0
@@ -127,13 +129,13 @@ class UavMecEnv:
             raise ValueError(f"action must have shape {(self.num_envs, sc.num_uavs, 2)}, got {action.shape}")
         old = self._uav_xy
         new, flags = ph.move_uavs(old, action, sc)
-        moved_m = np.sqrt(np.sum((new - old) ** 2, axis=-1))
+        moved_m = np.hypot(new[..., 0] - old[..., 0], new[..., 1] - old[..., 1])
         self._uav_xy = new
-        self._user_xy = ph.move_users(self._user_xy, self._angle[:, self.t], self._speed[:, self.t], sc)
-        gain = ph.channel_gain(ph.horizontal_distance(new, self._user_xy), sc.altitude_m, sc.rho0)
+        self._user_xy = ph.move_users(self._user_xy, self._user_step[:, self.t], sc.area_m)
+        gain = ph.channel_gain_sq(ph.squared_distance(new, self._user_xy), sc.altitude_m, sc.rho0)
         served = ph.associate(gain, sc.users_per_uav)
-        se = ph.spectral_efficiency(gain, sc.user_power_w, sc.noise_w)
-        rate, user_rate = ph.uav_rates(served, se, sc.bandwidth_hz)
+        se_served = ph.served_spectral_efficiency(gain, served, sc)
+        rate, user_rate = ph.uav_rates(served, se_served, sc.bandwidth_hz, sc.num_uavs)
         e_flight = ph.flight_energy_j(moved_m, sc)
         e_compute = ph.compute_energy_j(rate, sc)
         violations = flags.sum(axis=-1).astype(np.int64)

@@ -31,14 +31,20 @@ def initial_uav_xy(sc: Scenario) -> np.ndarray:
 
 def clip_unit_disc(action: np.ndarray) -> np.ndarray:
     """[E, N, 2] -> same, scaled so |a| <= 1 (no UAV exceeds v_max on a diagonal)."""
-    norm = np.sqrt(np.sum(action * action, axis=-1, keepdims=True))
+    norm = np.sqrt(action[..., 0] ** 2 + action[..., 1] ** 2)[..., None]
     return action / np.maximum(norm, 1.0)
 
 
+def squared_distance(uav_xy: np.ndarray, user_xy: np.ndarray) -> np.ndarray:
+    """Eq 1 squared: d^2_{m,n} [E, M, N] from uav_xy [E, N, 2] and user_xy [E, M, 2]."""
+    dx = user_xy[:, :, None, 0] - uav_xy[:, None, :, 0]
+    dy = user_xy[:, :, None, 1] - uav_xy[:, None, :, 1]
+    return dx * dx + dy * dy
+
+
 def horizontal_distance(uav_xy: np.ndarray, user_xy: np.ndarray) -> np.ndarray:
-    """Eq 1: d_{m,n} [E, M, N] from uav_xy [E, N, 2] and user_xy [E, M, 2]."""
-    diff = user_xy[:, :, None, :] - uav_xy[:, None, :, :]
-    return np.sqrt(np.sum(diff * diff, axis=-1))
+    """Eq 1: d_{m,n} [E, M, N]."""
+    return np.sqrt(squared_distance(uav_xy, user_xy))
 
 
 def channel_gain(d_m: np.ndarray, altitude_m: float, rho0: float) -> np.ndarray:
@@ -46,9 +52,14 @@ def channel_gain(d_m: np.ndarray, altitude_m: float, rho0: float) -> np.ndarray:
     return rho0 / (altitude_m**2 + d_m * d_m)
 
 
+def channel_gain_sq(d2_m2: np.ndarray, altitude_m: float, rho0: float) -> np.ndarray:
+    """Eq 2 from squared distances (no square root on the hot path)."""
+    return rho0 / (altitude_m**2 + d2_m2)
+
+
 def spectral_efficiency(gain: np.ndarray, user_power_w: float, noise_w: float) -> np.ndarray:
     """The log2(1 + P_u g / sigma^2) factor of eq 3, in bit/s/Hz."""
-    return np.log2(1.0 + user_power_w * gain / noise_w)
+    return np.log2(1.0 + (user_power_w / noise_w) * gain)
 
 
 def associate(gain: np.ndarray, users_per_uav: int) -> np.ndarray:
@@ -57,37 +68,52 @@ def associate(gain: np.ndarray, users_per_uav: int) -> np.ndarray:
     Repeatedly takes the (user, UAV) pair with the largest gain among unserved users and UAVs
     that still have capacity, so each UAV serves at most `users_per_uav` users, each user at most
     one UAV, nearest pairs first. Ties break on the lowest flat index (user-major), deterministic.
+    The loop runs over the N * users_per_uav picks; each pick is vectorised across environments.
     """
     E, M, N = gain.shape
     served = np.full((E, M), -1, dtype=np.int64)
     load = np.zeros((E, N), dtype=np.int64)
     avail = gain.copy()
+    flat = avail.reshape(E, M * N)  # a view: masking avail masks flat
     rows = np.arange(E)
     for _ in range(min(M, N * users_per_uav)):
-        flat = np.argmax(avail.reshape(E, M * N), axis=1)
-        m, n = np.divmod(flat, N)
-        ok = np.isfinite(avail[rows, m, n])  # False once an env has nothing left to pick
-        served[rows[ok], m[ok]] = n[ok]
-        load[rows[ok], n[ok]] += 1  # (e, n) pairs are unique per pick: one pick per env
-        e_ok, m_ok, n_ok = rows[ok], m[ok], n[ok]
-        avail[e_ok, m_ok, :] = -np.inf  # the user is taken
-        now_full = load[e_ok, n_ok] >= users_per_uav
-        avail[e_ok[now_full], :, n_ok[now_full]] = -np.inf  # a full UAV takes no more
+        idx = flat.argmax(axis=1)
+        ok = flat[rows, idx] > -np.inf  # False once an env has nothing left to pick
+        m, n = np.divmod(idx, N)
+        served[rows, m] = np.where(ok, n, served[rows, m])
+        load[rows, n] += ok
+        avail[rows, m, :] = -np.inf  # the user is taken (harmless where nothing was left)
+        now_full = ok & (load[rows, n] >= users_per_uav)
+        if now_full.any():
+            avail[rows[now_full], :, n[now_full]] = -np.inf  # a full UAV takes no more
     return served
 
 
-def uav_rates(served: np.ndarray, se: np.ndarray, bandwidth_hz: float) -> tuple[np.ndarray, np.ndarray]:
+def uav_rates(
+    served: np.ndarray, se_served: np.ndarray, bandwidth_hz: float, num_uavs: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Eq 3 with B shared equally: R_n [E, N] (sum over served users) and per-user rate [E, M].
 
-    served [E, M], se [E, M, N] spectral efficiency. A UAV with k served users gives each B / k.
+    served [E, M] (UAV index or -1); se_served [E, M] the spectral efficiency of each user on its
+    serving UAV (ignored where served = -1). A UAV with k served users gives each B / k.
     """
-    E, M, N = se.shape
-    onehot = served[:, :, None] == np.arange(N)[None, None, :]  # [E, M, N]
-    k = onehot.sum(axis=1)  # [E, N] users per UAV
-    share_hz = bandwidth_hz / np.maximum(k, 1)  # B_m = B / k_n
-    user_rate = np.sum(np.where(onehot, se * share_hz[:, None, :], 0.0), axis=2)  # [E, M]
-    rate = np.sum(np.where(onehot, se, 0.0), axis=1) * share_hz  # [E, N]
+    E, M = served.shape
+    N = num_uavs
+    on = served >= 0
+    uav = np.where(on, served, 0)
+    key = (np.arange(E)[:, None] * N + uav).ravel()  # scatter-add per (env, UAV)
+    k = np.bincount(key, weights=on.ravel(), minlength=E * N).reshape(E, N)
+    se_sum = np.bincount(key, weights=np.where(on, se_served, 0.0).ravel(), minlength=E * N).reshape(E, N)
+    share_hz = bandwidth_hz / np.maximum(k, 1.0)  # B_m = B / k_n
+    rate = se_sum * share_hz
+    user_rate = np.where(on, se_served * np.take_along_axis(share_hz, uav, axis=1), 0.0)
     return rate, user_rate
+
+
+def served_spectral_efficiency(gain: np.ndarray, served: np.ndarray, sc: Scenario) -> np.ndarray:
+    """se_served [E, M]: eq 3's log factor for each user on its serving UAV (0 where unserved)."""
+    g = np.take_along_axis(gain, np.maximum(served, 0)[:, :, None], axis=2)[:, :, 0]
+    return np.where(served >= 0, spectral_efficiency(g, sc.user_power_w, sc.noise_w), 0.0)
 
 
 def flight_energy_j(distance_m: np.ndarray, sc: Scenario) -> np.ndarray:
@@ -120,8 +146,9 @@ def move_uavs(uav_xy: np.ndarray, action: np.ndarray, sc: Scenario) -> tuple[np.
     proposed = np.clip(proposed, 0.0, L)
     if sc.obstacles:
         ob = np.asarray(sc.obstacles, dtype=np.float64)  # [K, 3]
-        diff = proposed[:, :, None, :] - ob[None, None, :, :2]
-        d2 = np.sum(diff * diff, axis=-1)  # [E, N, K]
+        dx = proposed[:, :, None, 0] - ob[:, 0]
+        dy = proposed[:, :, None, 1] - ob[:, 1]
+        d2 = dx * dx + dy * dy  # [E, N, K]
         inside = np.any(d2 < (ob[:, 2] + sc.phi_m) ** 2, axis=-1)
         flags[..., C_6E_OBSTACLE] = inside
         proposed = np.where(inside[..., None], uav_xy, proposed)
@@ -132,8 +159,9 @@ def move_uavs(uav_xy: np.ndarray, action: np.ndarray, sc: Scenario) -> tuple[np.
 def too_close(uav_xy: np.ndarray, psi_m: float) -> np.ndarray:
     """6b: [E, N] True where a UAV is closer than psi to any other UAV."""
     N = uav_xy.shape[1]
-    diff = uav_xy[:, :, None, :] - uav_xy[:, None, :, :]
-    d2 = np.sum(diff * diff, axis=-1)  # [E, N, N]
+    dx = uav_xy[:, :, None, 0] - uav_xy[:, None, :, 0]
+    dy = uav_xy[:, :, None, 1] - uav_xy[:, None, :, 1]
+    d2 = dx * dx + dy * dy  # [E, N, N]
     d2[:, np.arange(N), np.arange(N)] = np.inf
     return np.any(d2 < psi_m * psi_m, axis=-1)
 
@@ -145,10 +173,15 @@ def reflect(x: np.ndarray, L: float) -> np.ndarray:
     return np.clip(x, 0.0, L)
 
 
-def move_users(user_xy: np.ndarray, angle: np.ndarray, speed_mps: np.ndarray, sc: Scenario) -> np.ndarray:
-    """Random walk: [E, M, 2] moved by speed * dt in direction angle, reflecting at the boundary."""
-    step = (speed_mps * sc.slot_s)[..., None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
-    return reflect(user_xy + step, sc.area_m)
+def move_users(user_xy: np.ndarray, step_m: np.ndarray, area_m: float) -> np.ndarray:
+    """Random walk: user_xy [E, M, 2] plus this slot's displacement [E, M, 2], reflected into the area."""
+    return reflect(user_xy + step_m, area_m)
+
+
+def user_steps(angle: np.ndarray, speed_mps: np.ndarray, slot_s: float) -> np.ndarray:
+    """Displacements [..., 2] of a random walk from direction angles and speeds (drawn per episode)."""
+    dist = speed_mps * slot_s
+    return np.stack([dist * np.cos(angle), dist * np.sin(angle)], axis=-1)
 
 
 def reward(rate_bps: np.ndarray, energy_j: np.ndarray, violations: np.ndarray, sc: Scenario) -> np.ndarray:
