@@ -1,0 +1,353 @@
+"""The training loop: R independent runs stepped as one batched simulator and one stacked learner.
+
+`train(spec)` is a generator of progress events; it never prints. Each run r has its own seed,
+its own episode seeds (`SeedSequence(seed).spawn`), its own exploration-noise Generator, its own
+run directory and MCAP log; the runs share only the batched arrays (R x E environments in one
+`UavMecEnv`, parameters [R * N, ...] in one `StackedMaddpg`). Federated aggregation stays within
+a run. With R = 1 this is an ordinary `pfdrl train`.
+
+Per episode batch (E episodes per run in parallel, E = `num_envs`):
+  reset with each run's next E episode seeds -> 200 slots of (act with Gaussian noise of the
+  episode's std, or uniform during warm-up; env.step; store (s, a, r, s', terminated=0); maybe
+  update) -> write the E episodes and their /pfdrl/train metrics -> checkpoint if due.
+
+Resume: `run_dir/resume.safetensors` (written atomically at every checkpoint) holds the learner,
+its replay buffer and the RNG states, so a resumed run continues exactly as an uninterrupted
+one would. The MCAP log's `checkpoint/ep<K>.safetensors` attachments hold the networks and
+optimiser state for `evaluate` and for sharing (no replay buffer: it is large).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pfdrl_cli.errors import RunFailure, UsageError
+from pfdrl_cli.sim import Scenario, UavMecEnv, spawn_env_seeds
+
+RESUME_FILE = "resume.safetensors"
+LOCK_FILE = ".lock"
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    scenario: Scenario
+    learner: Any  # pfdrl_cli.learn.LearnerConfig (kept Any so this module imports without torch)
+    episodes: int
+    seeds: tuple[int, ...]
+    run_dirs: tuple[Path, ...]
+    num_envs: int = 1
+    record: str = "all"
+    checkpoint_every: int = 50
+    foxglove: bool = False
+    command: str = ""
+    preset: str = "cpu"
+    resume: bool = False
+    extra_config: dict[str, Any] = field(default_factory=dict)
+
+    def config_dict(self) -> dict[str, Any]:
+        """The full resolved configuration, as logged in `pfdrl.run` and `config.toml`."""
+        return {
+            "learner": self.learner.to_dict(),
+            "train": {"episodes": self.episodes, "num_envs": self.num_envs, "record": self.record,
+                      "checkpoint_every": self.checkpoint_every, "preset": self.preset, "foxglove": self.foxglove},
+            "scenario": self.scenario.to_dict(),
+            **self.extra_config,
+        }
+
+
+@dataclass
+class EpisodeEvent:
+    """One run's batch of finished episodes."""
+
+    run: int
+    run_dir: Path
+    episodes_done: int
+    episodes_total: int
+    summaries: list[dict[str, Any]]
+    metrics: dict[str, Any]
+    noise_std: float
+    wall_s: float
+    checkpoint: str | None = None
+
+
+@dataclass
+class DoneEvent:
+    run: int
+    run_dir: Path
+    status: str  # "finished" | "interrupted"
+    episodes_done: int
+    last_checkpoint: str | None
+    wall_s: float
+
+
+class RunLock:
+    """An exclusive advisory lock on a run directory: two trainings into one directory at once fail."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.path = run_dir / LOCK_FILE
+        self._fd: int | None = None
+
+    def __enter__(self) -> RunLock:
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self._fd)
+            self._fd = None
+            raise UsageError(f"--out {self.path.parent}: another pfdrl process is training into this directory") from None
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class _Run:
+    """Per-run state that is not batched: seeds, noise generator, writer, counters."""
+
+    def __init__(self, index: int, seed: int, run_dir: Path, spec: TrainSpec) -> None:
+        self.index, self.seed, self.run_dir = index, int(seed), run_dir
+        ss = np.random.SeedSequence(self.seed)
+        self.episode_root, noise_ss = ss.spawn(2)
+        self.noise_rng = np.random.default_rng(noise_ss)
+        self.episodes_done = 0
+        self.last_checkpoint: str | None = None
+        self.metric_sums: dict[str, np.ndarray] = {}
+        self.metric_rounds = 0
+        self.comm_bytes = 0
+
+    def next_env_seeds(self, count: int) -> np.ndarray:
+        return spawn_env_seeds(self.episode_root, count)
+
+    def restore_seed_streams(self, spawned: int, noise_state: dict[str, Any]) -> None:
+        ss = np.random.SeedSequence(self.seed)
+        self.episode_root = ss.spawn(2)[0]
+        self.episode_root.spawn(spawned)  # advance past the episodes already run
+        self.noise_rng.bit_generator.state = noise_state
+
+
+def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> Iterator[EpisodeEvent | DoneEvent]:
+    """Train R runs; yields an EpisodeEvent per run per episode batch, then a DoneEvent per run."""
+    import torch
+
+    from pfdrl_cli.learn import StackedMaddpg
+    from pfdrl_cli.record import EpisodeBuffer, RunWriter, next_segment_path, write_summary
+
+    sc, cfg = spec.scenario, spec.learner
+    R, E, N = len(spec.seeds), spec.num_envs, sc.num_uavs
+    if spec.episodes % E:
+        raise UsageError(f"--episodes ({spec.episodes}) must be a multiple of --envs ({E})")
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    runs = [_Run(i, s, d, spec) for i, (s, d) in enumerate(zip(spec.seeds, spec.run_dirs, strict=True))]
+    env = UavMecEnv(sc, num_envs=R * E, seed=0)  # episode seeds always come from the runs
+    learner = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=list(spec.seeds))
+    env_steps = 0
+    if spec.resume:
+        env_steps = _resume(learner, runs)
+    locks = [RunLock(r.run_dir).__enter__() for r in runs]
+    writers = []
+    try:
+        for r in runs:
+            writers.append(RunWriter(
+                next_segment_path(r.run_dir), scenario=sc, algo=cfg.algo, seed=r.seed, config=spec.config_dict(),
+                command=spec.command, record=spec.record, foxglove=spec.foxglove,
+            ).__enter__())
+        buffers = [EpisodeBuffer(sc, E) for _ in runs]
+        t_start = time.perf_counter()
+        status = "finished"
+        while runs[0].episodes_done < spec.episodes:
+            if should_stop():
+                status = "interrupted"
+                break
+            t0 = time.perf_counter()
+            first = runs[0].episodes_done
+            noise_std = cfg.noise_std(first)
+            seeds = np.concatenate([r.next_env_seeds(E) for r in runs])
+            obs = env.reset(env_seeds=seeds)
+            state = env.state()
+            for r, b in zip(runs, buffers, strict=True):
+                sl = slice(r.index * E, (r.index + 1) * E)
+                b.begin(np.arange(first, first + E), seeds[sl], "train", env.uav_xy[sl], env.user_xy[sl])
+            for _ in range(sc.episode_slots):
+                obs4 = obs.reshape(R, E, N, -1)
+                if learner.warming_up(env_steps):
+                    action = learner.act(obs4, generator=[r.noise_rng for r in runs], uniform=True)
+                else:
+                    action = learner.act(obs4, noise_std, generator=[r.noise_rng for r in runs])
+                if not np.isfinite(action).all():
+                    raise RunFailure(f"training diverged at episode {first}: non-finite actions; "
+                                     f"last good checkpoint: {runs[0].last_checkpoint or 'none'}")
+                flat_action = action.reshape(R * E, N, 2)
+                obs, reward, done, info = env.step(flat_action)
+                next_state = env.state()
+                learner.observe(state.reshape(R, E, -1), action, reward.reshape(R, E, N),
+                                next_state.reshape(R, E, -1), info["terminated"].reshape(R, E))
+                state = next_state
+                env_steps += 1
+                m = learner.maybe_update(env_steps)
+                if m is not None:
+                    _accumulate(runs, m)
+                for r, b in zip(runs, buffers, strict=True):
+                    sl = slice(r.index * E, (r.index + 1) * E)
+                    b.add(action[r.index], reward[sl], {k: v[sl] for k, v in info.items() if _batched(v, R * E)},
+                          env.uav_xy[sl], env.user_xy[sl])
+            bad = learner.check_finite()
+            if bad is not None:
+                raise RunFailure(f"training diverged at episode {first + E - 1}: {bad} is not finite; "
+                                 f"last good checkpoint: {runs[0].last_checkpoint or 'none'}")
+            wall = time.perf_counter() - t0
+            batch_summaries, batch_metrics = [], []
+            for r, w, b in zip(runs, writers, buffers, strict=True):
+                batch_summaries.append(w.write_episodes(b, wall_s=wall))
+                metrics = _pop_metrics(r, learner)
+                batch_metrics.append(metrics)
+                for k in range(E):
+                    w.write_train(first + k, critic_loss=metrics["critic_loss"], actor_loss=metrics["actor_loss"],
+                                  noise_std=noise_std, alpha=metrics["alpha"], comm_bytes=metrics["comm_bytes"] if k == 0 else 0)
+                r.episodes_done += E
+            ckpt = None
+            done_all = runs[0].episodes_done >= spec.episodes
+            if spec.checkpoint_every and (runs[0].episodes_done % spec.checkpoint_every == 0 or done_all):
+                ckpt = _checkpoint(learner, runs, writers, env_steps, spec, time.perf_counter() - t_start)
+            for r in runs:
+                yield EpisodeEvent(r.index, r.run_dir, r.episodes_done, spec.episodes, batch_summaries[r.index],
+                                   batch_metrics[r.index], noise_std, wall, ckpt)
+        if status == "interrupted" and runs[0].episodes_done and runs[0].last_checkpoint != f"ep{runs[0].episodes_done}":
+            _checkpoint(learner, runs, writers, env_steps, spec, time.perf_counter() - t_start)
+        total = time.perf_counter() - t_start
+        for r in runs:
+            write_summary(r.run_dir, _summary(r, spec, status, total))
+            yield DoneEvent(r.index, r.run_dir, status, r.episodes_done, r.last_checkpoint, total)
+    finally:
+        for w in writers:
+            w.__exit__(None, None, None)
+        for lk in locks:
+            lk.__exit__()
+
+
+def _batched(v: Any, rows: int) -> bool:
+    return isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == rows
+
+
+def _accumulate(runs: list[_Run], m: dict[str, Any]) -> None:
+    for r in runs:
+        for k in ("critic_loss", "actor_loss"):
+            r.metric_sums[k] = r.metric_sums.get(k, 0.0) + np.asarray(m[k][r.index], dtype=np.float64)
+        r.metric_rounds += 1
+        r.comm_bytes += int(m["comm_bytes"])
+
+
+def _pop_metrics(r: _Run, learner: Any) -> dict[str, Any]:
+    n = max(r.metric_rounds, 1)
+    N = learner.N
+    out = {
+        "critic_loss": [float(x) for x in np.asarray(r.metric_sums.get("critic_loss", np.full(N, np.nan))) / n],
+        "actor_loss": [float(x) for x in np.asarray(r.metric_sums.get("actor_loss", np.full(N, np.nan))) / n],
+        "alpha": [float(a) for a in learner.alpha[r.index].tolist()],
+        "comm_bytes": r.comm_bytes,
+        "rounds": r.metric_rounds,
+    }
+    r.metric_sums, r.metric_rounds, r.comm_bytes = {}, 0, 0
+    return out
+
+
+def _checkpoint(learner: Any, runs: list[_Run], writers: list[Any], env_steps: int, spec: TrainSpec,
+                wall_s: float) -> str:
+    """Write `checkpoint/ep<K>` into every run's log and refresh each run's resume file."""
+    from safetensors.torch import save
+
+    from pfdrl_cli.record import write_summary
+
+    full = learner.state_dict(include_buffer=True)
+    name = f"ep{runs[0].episodes_done}"
+    for r, w in zip(runs, writers, strict=True):
+        nets = {k: v for k, v in full.items() if not k.startswith("buffer.")}
+        meta = {"episode": str(r.episodes_done), "env_steps": str(env_steps), "algo": spec.learner.algo,
+                "seed": str(r.seed), "run": "0"}
+        w.write_checkpoint(name, _single_run(nets, r, learner), meta)
+        resume_meta = {
+            "episodes_done": str(r.episodes_done), "env_steps": str(env_steps), "checkpoint": name,
+            "noise_rng": json.dumps(r.noise_rng.bit_generator.state),
+            "episodes_spawned": str(r.episodes_done),
+        }
+        tensors = _single_run(dict(full), r, learner)
+        _atomic_write_bytes(r.run_dir / RESUME_FILE, save({k: v.contiguous() for k, v in tensors.items()}, resume_meta))
+        r.last_checkpoint = name
+        write_summary(r.run_dir, _summary(r, spec, "running", wall_s))
+    return name
+
+
+def _single_run(sd: dict[str, Any], r: _Run, learner: Any) -> dict[str, Any]:
+    """Run r's slice of a stacked state dict, shaped as a learner with R = 1 would save it."""
+    return learner.run_state_dict(sd, r.index) if learner.R > 1 else sd
+
+
+def _resume(learner: Any, runs: list[_Run]) -> int:
+    from safetensors import SafetensorError
+    from safetensors.torch import load
+
+    from pfdrl_cli.errors import DataError
+
+    env_steps = None
+    for r in runs:
+        path = r.run_dir / RESUME_FILE
+        if not path.is_file():
+            raise UsageError(f"--resume {r.run_dir}: no {RESUME_FILE} (the run never reached a checkpoint)")
+        data = path.read_bytes()
+        try:
+            sd = load(data)
+            meta = _safetensors_metadata(data)
+        except (SafetensorError, ValueError) as e:
+            raise DataError(f"{path}: not a valid safetensors resume file ({e})") from None
+        learner.load_run_state_dict(sd, r.index) if learner.R > 1 else learner.load_state_dict(sd)
+        r.episodes_done = int(meta["episodes_done"])
+        r.last_checkpoint = meta["checkpoint"]
+        r.restore_seed_streams(int(meta["episodes_spawned"]), json.loads(meta["noise_rng"]))
+        env_steps = int(meta["env_steps"])
+    return int(env_steps or 0)
+
+
+def _safetensors_metadata(data: bytes) -> dict[str, str]:
+    """The `__metadata__` of a safetensors byte string (its JSON header), without loading tensors."""
+    n = int.from_bytes(data[:8], "little")
+    if n <= 0 or n > len(data) - 8:
+        raise ValueError("bad header length")
+    header = json.loads(data[8 : 8 + n])
+    meta = header.get("__metadata__", {})
+    if not isinstance(meta, dict):
+        raise ValueError("bad metadata")
+    return {str(k): str(v) for k, v in meta.items()}
+
+
+def _summary(r: _Run, spec: TrainSpec, status: str, wall_s: float) -> dict[str, Any]:
+    return {
+        "status": status,
+        "algo": spec.learner.algo,
+        "seed": r.seed,
+        "scenario": spec.scenario.name,
+        "episodes_done": r.episodes_done,
+        "episodes_total": spec.episodes,
+        "last_checkpoint": r.last_checkpoint,
+        "wall_s": round(wall_s, 3),
+        "preset": spec.preset,
+    }
