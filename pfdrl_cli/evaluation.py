@@ -51,7 +51,7 @@ def load_trained_policy(path: Path, checkpoint: str | None = None) -> TrainedPol
     sd = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
     policy = greedy_policy(sd)
     meta = log.metadata
-    sc: Scenario = meta["scenario"]
+    sc: Scenario = log.scenario
     probe = np.zeros((1, sc.num_uavs, sc.obs_dim))
     try:
         policy(probe)

@@ -148,8 +148,6 @@ class _Run:
 
 def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> Iterator[EpisodeEvent | DoneEvent]:
     """Train R runs; yields an EpisodeEvent per run per episode batch, then a DoneEvent per run."""
-    import torch
-
     from pfdrl_cli.learn import StackedMaddpg
     from pfdrl_cli.record import EpisodeBuffer, RunWriter, next_segment_path, write_summary
 
@@ -157,7 +155,6 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
     R, E, N = len(spec.seeds), spec.num_envs, sc.num_uavs
     if spec.episodes % E:
         raise UsageError(f"--episodes ({spec.episodes}) must be a multiple of --envs ({E})")
-    torch.use_deterministic_algorithms(True, warn_only=True)
     runs = [_Run(i, s, d, spec) for i, (s, d) in enumerate(zip(spec.seeds, spec.run_dirs, strict=True))]
     env = UavMecEnv(sc, num_envs=R * E, seed=0)  # episode seeds always come from the runs
     learner = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=list(spec.seeds))

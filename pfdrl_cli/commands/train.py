@@ -89,6 +89,8 @@ def command(
         raise UsageError(f"--preset: unknown preset '{preset}' (allowed: {', '.join(PRESETS)})")
     _check_record(record)
     _check_device(device)
+    if episodes is not None and episodes % envs:
+        raise UsageError(f"--episodes ({episodes}) must be a multiple of --envs ({envs})")
 
     if resume is not None:
         spec = _resume_spec(resume, episodes, record, device)
@@ -148,7 +150,7 @@ def _resume_spec(run_dir: Path, episodes: int | None, record: str, device: str):
     learner = LearnerConfig.from_dict({**config["learner"], "device": device})
     train_cfg = config["train"]
     total = int(train_cfg["episodes"]) if episodes is None else episodes
-    return TrainSpec(scenario=meta["scenario"], learner=learner, episodes=total, seeds=(int(meta["seed"]),),
+    return TrainSpec(scenario=log.scenario, learner=learner, episodes=total, seeds=(int(meta["seed"]),),
                      run_dirs=(run_dir,), num_envs=int(train_cfg["num_envs"]), record=record,
                      checkpoint_every=int(train_cfg["checkpoint_every"]), foxglove=bool(train_cfg["foxglove"]),
                      command=" ".join(["pfdrl", *sys.argv[1:]]), preset=str(train_cfg["preset"]), resume=True)
@@ -171,7 +173,7 @@ def run_with_progress(spec: Any, quiet: bool) -> dict[str, Any]:
     try:
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                       TextColumn("{task.fields[stats]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-                      console=stderr, transient=False, disable=not stderr.is_terminal and quiet) as progress:
+                      console=stderr, transient=False, disable=not stderr.is_terminal) as progress:
             task = progress.add_task(f"{spec.learner.algo} on {spec.scenario.name}", total=spec.episodes, stats="")
             for ev in train(spec, should_stop=lambda: stop["flag"]):
                 if isinstance(ev, EpisodeEvent):

@@ -1,0 +1,152 @@
+"""`pfdrl train`: run directory, determinism, resume, refusal, divergence and signals."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pfdrl_cli.cli import main
+from pfdrl_cli.record import open_log
+
+SMOKE = ["train", "--scenario", "smoke", "--preset", "smoke"]
+
+
+def _train(capsys, *args: str) -> tuple[int, dict]:
+    code = main([*SMOKE, *args, "--json"])
+    out = capsys.readouterr().out
+    return code, (json.loads(out) if code == 0 else {})
+
+
+def _returns(run_dir: Path) -> np.ndarray:
+    return np.array([ep["return"] for ep in open_log(run_dir).episodes()])
+
+
+def test_train_writes_a_complete_run(tmp_path: Path, capsys):
+    out = tmp_path / "run"
+    code, res = _train(capsys, "--episodes", "6", "--checkpoint-every", "3", "--out", str(out))
+    assert code == 0
+    assert res["status"] == "finished" and res["episodes"] == 6 and res["last_checkpoint"] == "ep6"
+    assert {"run.mcap", "summary.json", "resume.safetensors"} <= {p.name for p in out.iterdir()}
+    log = open_log(out)
+    assert [e["episode"] for e in log.episodes()] == list(range(6))
+    assert log.checkpoint_names() == ["ep3", "ep6"]
+    assert len(log.train_metrics()) == 6
+    assert log.metadata["algo"] == "pf-maddpg" and int(log.metadata["seed"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "finished" and summary["episodes_done"] == 6
+
+
+def test_same_seed_same_curve_different_seed_differs(tmp_path: Path, capsys):
+    for name, seed in (("a", "3"), ("b", "3"), ("c", "4")):
+        assert _train(capsys, "--episodes", "4", "--seed", seed, "--checkpoint-every", "0",
+                      "--out", str(tmp_path / name))[0] == 0
+    a, b, c = (_returns(tmp_path / n) for n in "abc")
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path: Path, capsys):
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert _train(capsys, "--episodes", "8", "--checkpoint-every", "4", "--out", str(full))[0] == 0
+    assert _train(capsys, "--episodes", "4", "--checkpoint-every", "4", "--out", str(part))[0] == 0
+    code, res = _train(capsys, "--resume", str(part), "--episodes", "8")
+    assert code == 0 and res["episodes"] == 8
+    assert sorted(p.name for p in part.glob("run*.mcap")) == ["run.1.mcap", "run.mcap"]
+    log = open_log(part)
+    assert [e["episode"] for e in log.episodes()] == list(range(8))
+    # the replay buffer, networks, optimiser and RNG states are all restored: bit-identical
+    assert np.array_equal(_returns(full), _returns(part))
+
+
+def test_out_holding_a_run_is_refused_and_untouched(tmp_path: Path, capsys):
+    out = tmp_path / "run"
+    assert _train(capsys, "--episodes", "2", "--out", str(out))[0] == 0
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    code = main([*SMOKE, "--episodes", "2", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and "already holds a run" in err and len(err.strip().splitlines()) == 1
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main([*SMOKE, "--episodes", "2", "--out", str(f)]) == 2
+    assert "is a file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--episodes", "0"], "--episodes must be >= 1"),
+    (["--alpha", "1.5"], "--alpha must be <= 1.0"),
+    (["--algo", "dqn"], "unknown algorithm 'dqn'"),
+    (["--preset", "fast"], "unknown preset 'fast'"),
+    (["--record", "every:0"], "--record"),
+    (["--device", "cuda"], "--device"),
+    (["--episodes", "5", "--envs", "2"], "multiple of --envs"),
+    (["--scenario", "nope"], "unknown scenario 'nope'"),
+    (["--episodes", "x"], "--episodes"),
+])
+def test_bad_values_exit_2_with_one_line_and_create_nothing(tmp_path: Path, capsys, args, needle):
+    out = tmp_path / "run"
+    if args[:2] == ["--device", "cuda"]:
+        import torch
+
+        if torch.cuda.is_available():
+            pytest.skip("a GPU is present")
+    code = main([*SMOKE, *args, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert needle in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not any(out.glob("run*.mcap"))
+
+
+def test_divergence_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp_path: Path, capsys, monkeypatch):
+    from pfdrl_cli.learn import StackedMaddpg
+
+    calls = {"n": 0}
+
+    def check_finite(self):
+        calls["n"] += 1
+        return "critic.eval" if calls["n"] >= 3 else None
+
+    monkeypatch.setattr(StackedMaddpg, "check_finite", check_finite)
+    out = tmp_path / "run"
+    code = main([*SMOKE, "--episodes", "6", "--checkpoint-every", "2", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "diverged at episode 2" in err and "critic.eval" in err and "ep2" in err
+    log = open_log(out)
+    assert log.checkpoint_names() == ["ep2"]
+    assert [e["episode"] for e in log.episodes()] == [0, 1]
+
+
+@pytest.mark.slow
+def test_sigterm_finishes_the_episode_checkpoints_and_resumes(tmp_path: Path):
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "pfdrl_cli.cli", *SMOKE, "--episodes", "400", "--checkpoint-every", "0",
+           "--out", str(out), "--json"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    deadline = time.time() + 60
+    while time.time() < deadline and not (out / "run.mcap").exists():
+        time.sleep(0.2)
+    time.sleep(3.0)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0, stderr.decode()
+    res = json.loads(stdout)
+    assert res["status"] == "interrupted" and 0 < res["episodes"] < 400
+    assert res["resume_command"] == f"pfdrl train --resume {out}"
+    log = open_log(out)
+    assert not log.truncated
+    assert log.checkpoint_names() == [f"ep{res['episodes']}"]
+    done = subprocess.run([sys.executable, "-m", "pfdrl_cli.cli", "train", "--resume", str(out),
+                           "--episodes", str(res["episodes"] + 2), "--json"], capture_output=True, timeout=120)
+    assert done.returncode == 0, done.stderr.decode()
+    assert json.loads(done.stdout)["episodes"] == res["episodes"] + 2
