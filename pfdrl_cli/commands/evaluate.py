@@ -1,0 +1,277 @@
+"""Evaluate a policy on a scenario and record every episode to a run directory (MCAP log).
+
+Baselines: --policy random | hover | nearest. Prints mean return (sum of eq 7 rewards per UAV
+per episode), objective 6a (mean uploading rate per UAV per slot, Mbit/s), energy (J per episode,
+all UAVs), constraint violations per episode and the per-UAV return. The run directory gets
+run.mcap and summary.json. Episode i of seed S always sees the same world, whatever --envs is.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from pfdrl_cli.commands.common import check_range, print_json, stderr, stdout
+from pfdrl_cli.errors import UsageError
+
+POLICY_NAMES = ("random", "hover", "nearest")
+
+
+def command(
+    run: str | None = typer.Argument(
+        None,
+        help="A trained run directory or .mcap to evaluate (needs pfdrl train).",
+        metavar="RUN",
+        show_default=False,
+    ),
+    policy: str | None = typer.Option(None, "--policy", help="Baseline policy: random, hover or nearest."),
+    scenario: str | None = typer.Option(
+        None, "--scenario", help="Preset name or .toml path. [default: paper-30, or paper-45 with --users 45]"
+    ),
+    users: int | None = typer.Option(
+        None, "--users", help="Number of users M (overrides the scenario's num_users)."
+    ),
+    episodes: int = typer.Option(10, "--episodes", help="Episodes to evaluate."),
+    envs: int | None = typer.Option(
+        None, "--envs", help="Episodes stepped in parallel. [default: min(episodes, 16)]"
+    ),
+    seed: int = typer.Option(
+        0, "--seed", help="Run seed: fixes every episode's world and the random policy."
+    ),
+    out: Path | None = typer.Option(
+        None,
+        "--out",
+        help="Run directory to create. [default: runs/<scenario>-<policy>-s<seed>-<UTC timestamp>]",
+    ),
+    record: str = typer.Option(
+        "all", "--record", help="Slots to log: all, every:K (every K-th episode) or summary."
+    ),
+    foxglove: bool = typer.Option(
+        False, "--foxglove", help="Also log /foxglove/scene for Foxglove's 3D panel."
+    ),
+    json_out: bool = typer.Option(False, "--json", help="Print the results as one JSON document on stdout."),
+) -> None:
+    if run is not None:
+        result = evaluate_trained(
+            run,
+            episodes=episodes,
+            envs=envs,
+            seed=seed,
+            out=out,
+            record=record,
+            foxglove=foxglove,
+            json_out=json_out,
+        )
+    else:
+        if policy is None:
+            raise UsageError("give a trained RUN (directory or .mcap) or --policy random|hover|nearest")
+        result = evaluate_baseline(
+            policy,
+            scenario=scenario,
+            users=users,
+            episodes=episodes,
+            envs=envs,
+            seed=seed,
+            out=out,
+            record=record,
+            foxglove=foxglove,
+            json_out=json_out,
+        )
+    render(result, json_out)
+
+
+def evaluate_trained(run: str, **_: Any) -> dict[str, Any]:
+    """Greedy evaluation of a trained run's checkpoint (wraps its actor as a policy_fn)."""
+    raise UsageError("evaluating a trained run needs the learners (pfdrl train)")
+
+
+def resolve_scenario(scenario: str | None, users: int | None) -> Any:
+    from pfdrl_cli.sim import load_scenario
+
+    if users is not None:
+        check_range(users, "--users", lo=1)
+    name = scenario if scenario is not None else ("paper-45" if users == 45 else "paper-30")
+    return load_scenario(name, num_users=users)
+
+
+def default_run_dir(label: str, algo: str, seed: int) -> Path:
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    return Path("runs") / f"{label}-{algo}-s{seed}-{stamp}"
+
+
+def prepare_run_dir(out: Path) -> Path:
+    """Create the run directory; refuse a file or a directory that already holds a run."""
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: is a file, expected a run directory")
+    if (out / "run.mcap").exists():
+        raise UsageError(f"--out {out}: already holds a run (run.mcap); choose another directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--out {out}: cannot create ({e.strerror or e})") from None
+    return out
+
+
+def evaluate_baseline(
+    policy: str,
+    *,
+    scenario: str | None,
+    users: int | None,
+    episodes: int,
+    envs: int | None,
+    seed: int,
+    out: Path | None,
+    record: str,
+    foxglove: bool,
+    json_out: bool,
+) -> dict[str, Any]:
+    from pfdrl_cli.record import parse_record_mode
+    from pfdrl_cli.sim import POLICIES
+
+    if policy not in POLICY_NAMES:
+        raise UsageError(f"--policy must be one of {', '.join(POLICY_NAMES)} (got {policy!r})")
+    check_range(episodes, "--episodes", lo=1)
+    check_range(seed, "--seed", lo=0)
+    if envs is not None:
+        check_range(envs, "--envs", lo=1)
+    parse_record_mode(record)
+    sc = resolve_scenario(scenario, users)
+    label = sc.name if users is None else f"{sc.name}-u{sc.num_users}"
+    rng = np.random.default_rng(
+        np.random.SeedSequence([seed, 0x706F6C])
+    )  # distinct from the env seeds' stream
+    base = POLICIES[policy]
+
+    def policy_fn(obs: np.ndarray) -> np.ndarray:
+        return base(obs, sc, rng)
+
+    config = {
+        "command": "evaluate",
+        "policy": policy,
+        "scenario": scenario or sc.name,
+        "users": users,
+        "episodes": episodes,
+        "num_envs": envs,
+        "seed": seed,
+        "record": record,
+        "foxglove": foxglove,
+    }
+    cmd = (
+        f"pfdrl evaluate --policy {policy} --scenario {scenario or sc.name}"
+        + (f" --users {users}" if users is not None else "")
+        + f" --episodes {episodes} --seed {seed} --record {record}"
+        + (" --foxglove" if foxglove else "")
+    )
+    result = run_evaluation(
+        sc,
+        policy_fn,
+        algo=policy,
+        label=label,
+        episodes=episodes,
+        envs=envs,
+        seed=seed,
+        out=out,
+        record=record,
+        foxglove=foxglove,
+        config=config,
+        command=cmd,
+        json_out=json_out,
+    )
+    result["policy"] = policy
+    return result
+
+
+def run_evaluation(
+    sc: Any,
+    policy_fn: Any,
+    *,
+    algo: str,
+    label: str,
+    episodes: int,
+    envs: int | None,
+    seed: int,
+    out: Path | None,
+    record: str,
+    foxglove: bool,
+    config: dict[str, Any],
+    command: str,
+    json_out: bool,
+) -> dict[str, Any]:
+    """Roll a policy out into a new run directory; shared by baselines and trained runs."""
+    from pfdrl_cli.record import RunWriter, write_summary
+    from pfdrl_cli.rollout import aggregate, run_policy_episodes
+
+    num_envs = min(episodes, 16) if envs is None else min(envs, episodes)
+    run_dir = prepare_run_dir(out if out is not None else default_run_dir(label, algo, seed))
+    summaries: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    with RunWriter(
+        run_dir / "run.mcap",
+        scenario=sc,
+        algo=algo,
+        seed=seed,
+        config=config,
+        command=command,
+        record=record,
+        foxglove=foxglove,
+    ) as writer:
+        progress = Progress(
+            TextColumn("evaluating {task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            console=stderr,
+            transient=True,
+            disable=not stderr.is_terminal,
+        )
+        with progress:
+            task = progress.add_task(f"{algo} on {label}", total=episodes)
+            for event in run_policy_episodes(
+                sc, policy_fn, episodes=episodes, num_envs=num_envs, seed=seed, writer=writer, phase="eval"
+            ):
+                summaries.extend(event["summaries"])
+                progress.update(task, completed=event["done"])
+        log_path = writer.path
+    stats = aggregate(summaries)
+    result: dict[str, Any] = {
+        **stats,
+        "algo": algo,
+        "scenario": sc.name,
+        "num_uavs": sc.num_uavs,
+        "num_users": sc.num_users,
+        "seed": seed,
+        "num_envs": num_envs,
+        "record": record,
+        "wall_s": time.perf_counter() - t0,
+        "run_dir": str(run_dir),
+        "log": str(log_path),
+    }
+    write_summary(run_dir, {**result, "episodes_detail": summaries})
+    return result
+
+
+def render(result: dict[str, Any], json_out: bool) -> None:
+    table = Table(
+        title=f"{result['algo']} on {result['scenario']} (N={result['num_uavs']}, M={result['num_users']}, "
+        f"{result['episodes']} episodes, seed {result['seed']})"
+    )
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    table.add_row(
+        "mean return (per UAV, per episode)", f"{result['mean_return']:.3f} ± {result['std_return']:.3f}"
+    )
+    table.add_row("objective 6a: mean rate per UAV per slot", f"{result['avg_rate_bps'] / 1e6:.3f} Mbit/s")
+    table.add_row("energy per episode (all UAVs)", f"{result['energy_j']:.1f} J")
+    table.add_row("violations per episode (all UAVs)", f"{result['violations']:.2f}")
+    for n, r in enumerate(result["per_uav_return"]):
+        table.add_row(f"return of UAV {n}", f"{r:.3f}")
+    table.add_row("log", result["log"])
+    (stderr if json_out else stdout).print(table)
+    if json_out:
+        print_json(result)

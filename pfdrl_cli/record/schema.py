@@ -1,0 +1,198 @@
+"""The log contract's message types (DESIGN.md section 5) and their fixed-point precisions.
+
+Messages are protobuf (measured against orjson JSON in docs/log-format.md: ~280 vs ~430 B per
+slot at M = 45). The schemas are built here in code as a `FileDescriptorProto` rather than from a
+.proto file so the package needs no protoc step; the descriptor is what the MCAP schema record
+carries (a serialised `FileDescriptorSet`), so any protobuf reader (mcap-protobuf-support,
+Foxglove) decodes the messages without pfdrl.
+
+Precision (the only place it is defined; writer, reader and `replay --verify` all use it):
+  - positions (`uav_xy`, `user_xy`, `initial_*`): uint32 fixed-point, 1 unit = POSITION_M metres;
+  - `action`: float32, exactly the array passed to `env.step` (rollouts cast actions to float32);
+  - `reward`, `rate_bps`, `energy_*_j` per slot: float32;
+  - episode summaries and training metrics: float64.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+from typing import Any
+
+import numpy as np
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+PACKAGE = "pfdrl"
+PROTO_FILE = "pfdrl/log.proto"
+STEP_TOPIC = "/pfdrl/step"
+EPISODE_TOPIC = "/pfdrl/episode"
+TRAIN_TOPIC = "/pfdrl/train"
+SCENE_TOPIC = "/foxglove/scene"
+METADATA_NAME = "pfdrl.run"
+CHECKPOINT_PREFIX = "checkpoint/"
+CHECKPOINT_SUFFIX = ".safetensors"
+SAFETENSORS_MEDIA_TYPE = "application/x-safetensors"
+
+# 0.1 m per unit: users move <= 2 m per slot on a 200 m area, so a decimetre is far below what
+# a plot or the terminal map can show, and it saves ~40 B per slot against centimetres at M = 45
+# (docs/log-format.md has the measurement). Exactness is kept where it matters: `replay --verify`
+# quantises the re-simulated positions with `quantise_xy` before comparing.
+POSITION_M = 0.1
+POSITION_UNIT = "dm"
+
+F = descriptor_pb2.FieldDescriptorProto
+_SCALAR, _REPEATED = F.LABEL_OPTIONAL, F.LABEL_REPEATED
+
+# (name, protobuf type, repeated) in field-number order; field numbers are 1.. in this order and
+# must never be reused (append new fields at the end).
+STEP_FIELDS: list[tuple[str, int, bool]] = [
+    ("episode", F.TYPE_UINT64, False),
+    ("t", F.TYPE_UINT32, False),
+    ("uav_xy", F.TYPE_UINT32, True),  # [N*2] x0 y0 x1 y1 ..., POSITION_M per unit
+    ("user_xy", F.TYPE_UINT32, True),  # [M*2]
+    ("action", F.TYPE_FLOAT, True),  # [N*2] float32, bit-exact
+    ("reward", F.TYPE_FLOAT, True),  # [N] eq 7
+    ("rate_bps", F.TYPE_FLOAT, True),  # [N] R_n(t), eq 3
+    ("served", F.TYPE_SINT32, True),  # [M] serving UAV index or -1
+    ("energy_flight_j", F.TYPE_FLOAT, True),  # [N] eq 4
+    ("energy_compute_j", F.TYPE_FLOAT, True),  # [N] eq 5
+    ("violations", F.TYPE_UINT32, True),  # [N] count of 6b-6e broken this slot
+]
+EPISODE_FIELDS: list[tuple[str, int, bool]] = [
+    ("episode", F.TYPE_UINT64, False),
+    ("phase", F.TYPE_STRING, False),
+    ("env_seed", F.TYPE_UINT64, False),
+    ("initial_uav_xy", F.TYPE_UINT32, True),
+    ("initial_user_xy", F.TYPE_UINT32, True),
+    ("return", F.TYPE_DOUBLE, True),  # [N] sum of eq 7 rewards
+    ("avg_rate_bps", F.TYPE_DOUBLE, False),  # objective 6a: mean R_n(t) over UAVs and slots
+    ("energy_j", F.TYPE_DOUBLE, True),  # [N] flight + compute
+    ("violations", F.TYPE_UINT32, True),  # [N] totals
+    ("wall_s", F.TYPE_DOUBLE, False),
+    ("slots", F.TYPE_UINT32, False),  # slots stepped (episode_slots unless cut short)
+    ("steps_recorded", F.TYPE_BOOL, False),  # whether /pfdrl/step holds this episode's slots
+]
+TRAIN_FIELDS: list[tuple[str, int, bool]] = [
+    ("episode", F.TYPE_UINT64, False),
+    ("critic_loss", F.TYPE_DOUBLE, True),
+    ("actor_loss", F.TYPE_DOUBLE, True),
+    ("noise_std", F.TYPE_DOUBLE, False),
+    ("alpha", F.TYPE_DOUBLE, True),
+    ("comm_bytes", F.TYPE_UINT64, False),
+]
+MESSAGES = {"Step": STEP_FIELDS, "Episode": EPISODE_FIELDS, "Train": TRAIN_FIELDS}
+
+
+def file_descriptor() -> descriptor_pb2.FileDescriptorProto:
+    fdp = descriptor_pb2.FileDescriptorProto(name=PROTO_FILE, package=PACKAGE, syntax="proto3")
+    for msg_name, fields in MESSAGES.items():
+        m = fdp.message_type.add(name=msg_name)
+        for number, (name, typ, repeated) in enumerate(fields, start=1):
+            m.field.add(name=name, number=number, type=typ, label=_REPEATED if repeated else _SCALAR)
+    return fdp
+
+
+@cache
+def schema_bytes() -> bytes:
+    """The serialised FileDescriptorSet an MCAP protobuf schema record carries."""
+    fds = descriptor_pb2.FileDescriptorSet()
+    fds.file.append(file_descriptor())
+    return fds.SerializeToString(deterministic=True)
+
+
+@cache
+def message_classes() -> dict[str, Any]:
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(file_descriptor())
+    return {
+        name: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{PACKAGE}.{name}"))
+        for name in MESSAGES
+    }
+
+
+def full_name(message: str) -> str:
+    return f"{PACKAGE}.{message}"
+
+
+# ---------------------------------------------------------------------------------------------
+# quantisation: one definition shared by the writer and `replay --verify`
+
+
+def quantise_xy(xy_m: np.ndarray) -> np.ndarray:
+    """Metres -> uint32 fixed-point units of POSITION_M (round half to even, like np.rint)."""
+    q = np.rint(np.asarray(xy_m, dtype=np.float64) / POSITION_M)
+    if q.size and q.min() < 0:
+        # the simulator keeps positions in [0, L]; a negative one is a bug upstream, not data
+        raise ValueError("positions must be >= 0 m to be logged (the area is [0, L]^2)")
+    return q.astype(np.uint32)
+
+
+def dequantise_xy(q: np.ndarray) -> np.ndarray:
+    """uint32 fixed-point -> metres (float64)."""
+    return np.asarray(q, dtype=np.float64) * POSITION_M
+
+
+def as_f32(x: np.ndarray) -> np.ndarray:
+    return np.asarray(x, dtype=np.float32)
+
+
+# Per-slot fields as the log holds them: name -> (dtype after quantisation, per-slot shape key)
+STEP_ARRAYS = {
+    "uav_xy": "N2",
+    "user_xy": "M2",
+    "action": "N2",
+    "reward": "N",
+    "rate_bps": "N",
+    "served": "M",
+    "energy_flight_j": "N",
+    "energy_compute_j": "N",
+    "violations": "N",
+}
+
+
+def quantise_step(
+    uav_xy: np.ndarray,
+    user_xy: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    rate_bps: np.ndarray,
+    served: np.ndarray,
+    energy_flight_j: np.ndarray,
+    energy_compute_j: np.ndarray,
+    violations: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """Full-precision slot arrays (any leading shape) -> exactly the values the log stores."""
+    return {
+        "uav_xy": quantise_xy(uav_xy),
+        "user_xy": quantise_xy(user_xy),
+        "action": as_f32(action),
+        "reward": as_f32(reward),
+        "rate_bps": as_f32(rate_bps),
+        "served": np.asarray(served).astype(np.int32),
+        "energy_flight_j": as_f32(energy_flight_j),
+        "energy_compute_j": as_f32(energy_compute_j),
+        "violations": np.asarray(violations).astype(np.uint32),
+    }
+
+
+def episode_summary(
+    reward: np.ndarray,
+    rate_bps: np.ndarray,
+    energy_flight_j: np.ndarray,
+    energy_compute_j: np.ndarray,
+    violations: np.ndarray,
+) -> dict[str, Any]:
+    """Summaries of one episode from its full-precision [T, N] slot arrays (float64).
+
+    One function for the writer and for verification, so both sum in the same order.
+    """
+    reward = np.ascontiguousarray(reward, dtype=np.float64)
+    rate = np.ascontiguousarray(rate_bps, dtype=np.float64)
+    energy = np.ascontiguousarray(energy_flight_j, dtype=np.float64) + np.ascontiguousarray(
+        energy_compute_j, dtype=np.float64
+    )
+    return {
+        "return": reward.sum(axis=0),
+        "avg_rate_bps": float(rate.mean()) if rate.size else 0.0,
+        "energy_j": energy.sum(axis=0),
+        "violations": np.asarray(violations, dtype=np.int64).sum(axis=0),
+    }

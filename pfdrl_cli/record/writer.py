@@ -1,0 +1,525 @@
+"""RunWriter: one MCAP segment of a run (DESIGN.md section 5), written as episodes finish.
+
+Crash behaviour: every `write_episodes` call ends by finishing the open zstd chunk, flushing the
+file object and fsync-ing it, so a process killed at any moment (kill -9) leaves a file whose
+chunks up to the last finished batch of episodes are complete; the reader scans such a file
+forwards and reports it as truncated. Only the episodes in flight (and the training metrics
+written after the last `write_episodes`) are lost.
+
+Determinism: the same seed and actions give a byte-identical file apart from wall-clock fields
+(`publish_time`, `created_utc`, `wall_s`, attachment `create_time`); with
+PFDRL_DETERMINISTIC_WALLCLOCK=1 (or `deterministic_wallclock=True`) those are zeroed too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import struct
+import sys
+import time
+from collections.abc import Mapping
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from pfdrl_cli import __version__
+from pfdrl_cli.errors import RunFailure, UsageError
+from pfdrl_cli.record import foxglove as fox
+from pfdrl_cli.record import schema as S
+from pfdrl_cli.record.wire import encode_steps
+from pfdrl_cli.sim.scenario import Scenario
+
+DETERMINISTIC_ENV = "PFDRL_DETERMINISTIC_WALLCLOCK"
+SEGMENT_RE = re.compile(r"^run(?:\.(\d+))?\.mcap$")
+_CHECKPOINT_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+# Larger chunks compress better; 4 MiB holds ~16 paper-45 episodes and is still cheap to rewrite.
+CHUNK_BYTES = 4 * 1024 * 1024
+
+
+# ---------------------------------------------------------------------------------------------
+# run directory helpers
+
+
+def segment_index(path: Path) -> int | None:
+    """run.mcap -> 0, run.3.mcap -> 3, anything else -> None."""
+    m = SEGMENT_RE.match(path.name)
+    if not m:
+        return None
+    return int(m.group(1)) if m.group(1) else 0
+
+
+def segment_paths(run_dir: str | Path) -> list[Path]:
+    """The run's MCAP segments in order: run.mcap, run.1.mcap, run.2.mcap, ..."""
+    d = Path(run_dir)
+    found = [(segment_index(p), p) for p in d.iterdir() if p.is_file() and segment_index(p) is not None]
+    return [p for _, p in sorted(found, key=lambda ip: ip[0] or 0)]
+
+
+def next_segment_path(run_dir: str | Path) -> Path:
+    """Where the next segment of a run goes: run.mcap, then run.1.mcap, run.2.mcap, ..."""
+    d = Path(run_dir)
+    existing = [segment_index(p) for p in segment_paths(d)] if d.is_dir() else []
+    if not existing:
+        return d / "run.mcap"
+    return d / f"run.{max(i or 0 for i in existing) + 1}.mcap"
+
+
+def write_summary(run_dir: str | Path, data: Mapping[str, Any]) -> Path:
+    """Write `summary.json` atomically (temp file in the same directory + os.replace)."""
+    d = Path(run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    target = d / "summary.json"
+    tmp = d / f".summary.json.{os.getpid()}.tmp"
+    text = json.dumps(dict(data), indent=2, sort_keys=True, default=_json_default) + "\n"
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise RunFailure(f"cannot write {target}: {e.strerror or e}") from None
+    return target
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def config_json(config: Mapping[str, Any]) -> str:
+    """Canonical JSON of a config (sorted keys) so equal configs give equal bytes."""
+    return json.dumps(dict(config), sort_keys=True, separators=(",", ":"), default=_json_default)
+
+
+def parse_record_mode(record: str) -> int | None:
+    """ "all" -> 1, "every:K" -> K, "summary" -> None (no step messages)."""
+    if record == "all":
+        return 1
+    if record == "summary":
+        return None
+    if record.startswith("every:"):
+        try:
+            k = int(record.split(":", 1)[1])
+        except ValueError:
+            k = 0
+        if k >= 1:
+            return k
+    raise UsageError(f"--record must be all, every:K (K >= 1) or summary (got {record!r})")
+
+
+def wallclock_is_deterministic() -> bool:
+    """PFDRL_DETERMINISTIC_WALLCLOCK=1: zero every wall-clock field (for byte-comparing logs)."""
+    return os.environ.get(DETERMINISTIC_ENV, "") not in ("", "0")
+
+
+def _torch_version() -> str:
+    torch = sys.modules.get("torch")  # never import torch here: record is used by torch-free commands
+    if torch is not None:
+        return str(torch.__version__)
+    try:
+        from importlib.metadata import version
+
+        return version("torch")
+    except Exception:
+        return "none"
+
+
+def _canonical_safetensors(data: bytes) -> bytes:
+    """Re-emit a safetensors header with sorted keys: the library writes `__metadata__` in hash
+    order, which would make two identical runs' files differ. Tensor bytes are untouched (their
+    offsets are relative to the end of the header); the header is space-padded to 8 bytes as
+    safetensors itself does."""
+    (n,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8 : 8 + n])
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    return struct.pack("<Q", len(text)) + text + data[8 + n :]
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+class EpisodeBuffer:
+    """Slot arrays of E concurrent episodes, accumulated at full precision until written.
+
+    Arrays are [T, E, ...] (slot-major, as the environment produces them); quantisation to the
+    logged precision happens once per batch in `RunWriter.write_episodes`.
+    """
+
+    def __init__(self, scenario: Scenario, num_envs: int) -> None:
+        self.scenario = scenario
+        self.num_envs = E = int(num_envs)
+        T, N, M = scenario.episode_slots, scenario.num_uavs, scenario.num_users
+        self.capacity = T
+        self.uav_xy = np.zeros((T, E, N, 2))
+        self.user_xy = np.zeros((T, E, M, 2))
+        self.action = np.zeros((T, E, N, 2), dtype=np.float32)
+        self.reward = np.zeros((T, E, N))
+        self.rate_bps = np.zeros((T, E, N))
+        self.served = np.zeros((T, E, M), dtype=np.int64)
+        self.energy_flight_j = np.zeros((T, E, N))
+        self.energy_compute_j = np.zeros((T, E, N))
+        self.violations = np.zeros((T, E, N), dtype=np.int64)
+        self.episodes = np.zeros(E, dtype=np.int64)
+        self.env_seeds = np.zeros(E, dtype=np.int64)
+        self.initial_uav_xy = np.zeros((E, N, 2))
+        self.initial_user_xy = np.zeros((E, M, 2))
+        self.phase = "train"
+        self.t = 0
+        self._begun = False
+
+    def _check(self, name: str, a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+        a = np.asarray(a)
+        if a.shape != shape:
+            raise ValueError(f"EpisodeBuffer: {name} must have shape {shape}, got {a.shape}")
+        return a
+
+    def begin(
+        self, episodes: np.ndarray, env_seeds: np.ndarray, phase: str, uav_xy: np.ndarray, user_xy: np.ndarray
+    ) -> None:
+        """Start E episodes: their numbers, env seeds, phase ("train"/"eval") and initial positions."""
+        E, N, M = self.num_envs, self.scenario.num_uavs, self.scenario.num_users
+        self.episodes = self._check("episodes", episodes, (E,)).astype(np.int64)
+        self.env_seeds = self._check("env_seeds", env_seeds, (E,)).astype(np.int64)
+        if len(set(self.episodes.tolist())) != E or self.episodes.min() < 0:
+            raise ValueError("EpisodeBuffer: episode numbers must be distinct and >= 0")
+        self.phase = str(phase)
+        self.initial_uav_xy = self._check("uav_xy", uav_xy, (E, N, 2)).astype(np.float64, copy=True)
+        self.initial_user_xy = self._check("user_xy", user_xy, (E, M, 2)).astype(np.float64, copy=True)
+        self.t = 0
+        self._begun = True
+
+    def add(
+        self,
+        action: np.ndarray,
+        reward: np.ndarray,
+        info: Mapping[str, Any],
+        uav_xy: np.ndarray,
+        user_xy: np.ndarray,
+    ) -> None:
+        """One slot: the float32 action given to env.step, its reward, info, and the new positions."""
+        if not self._begun:
+            raise RuntimeError("EpisodeBuffer.add before begin()")
+        if self.t >= self.capacity:
+            raise RuntimeError(f"EpisodeBuffer: more than episode_slots = {self.capacity} slots added")
+        E, N, M = self.num_envs, self.scenario.num_uavs, self.scenario.num_users
+        action = np.asarray(action)
+        if action.dtype != np.float32:
+            # the log's exactness contract: what is logged is exactly what env.step received
+            raise TypeError(
+                f"EpisodeBuffer: action must be float32 (got {action.dtype}); cast before env.step"
+            )
+        t = self.t
+        self.action[t] = self._check("action", action, (E, N, 2))
+        self.reward[t] = self._check("reward", reward, (E, N))
+        self.rate_bps[t] = self._check("rate_bps", info["rate_bps"], (E, N))
+        self.served[t] = self._check("served", info["served"], (E, M))
+        self.energy_flight_j[t] = self._check("energy_flight_j", info["energy_flight_j"], (E, N))
+        self.energy_compute_j[t] = self._check("energy_compute_j", info["energy_compute_j"], (E, N))
+        self.violations[t] = self._check("violations", info["violations"], (E, N))
+        self.uav_xy[t] = self._check("uav_xy", uav_xy, (E, N, 2))
+        self.user_xy[t] = self._check("user_xy", user_xy, (E, M, 2))
+        self.t += 1
+
+    @property
+    def slots(self) -> int:
+        return self.t
+
+
+class RunWriter:
+    """Writes one MCAP segment; use as a context manager (the file is always finished)."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        scenario: Scenario,
+        algo: str,
+        seed: int,
+        config: Mapping[str, Any],
+        command: str,
+        record: str = "all",
+        foxglove: bool = False,
+        fsync: bool = True,
+        deterministic_wallclock: bool | None = None,
+    ) -> None:
+        p = Path(path)
+        if p.is_dir():
+            p = next_segment_path(p)
+        self.path = p
+        self.scenario = scenario
+        self.algo = algo
+        self.seed = int(seed)
+        self.record = record
+        self._every = parse_record_mode(record)
+        self.foxglove = bool(foxglove)
+        self._fsync = fsync
+        self._zero_wall = (
+            wallclock_is_deterministic() if deterministic_wallclock is None else bool(deterministic_wallclock)
+        )
+        self._slot_ns = int(round(scenario.slot_s * 1e9))
+        self._last_log_time = 0
+        self._seq: dict[int, int] = {}
+        self._closed = False
+        self.counts = {S.STEP_TOPIC: 0, S.EPISODE_TOPIC: 0, S.TRAIN_TOPIC: 0, S.SCENE_TOPIC: 0}
+        self.checkpoints: list[str] = []
+        try:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            self._file: IO[bytes] = open(p, "xb")  # never overwrite a segment
+        except FileExistsError:
+            raise UsageError(f"{p}: already exists (a run segment is never overwritten)") from None
+        except OSError as e:
+            raise RunFailure(f"cannot create {p}: {e.strerror or e}") from None
+        self._classes = S.message_classes()
+        self._w = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library=f"pfdrl/{__version__}")
+        sid = self._w.register_schema(S.full_name("Step"), "protobuf", S.schema_bytes())
+        eid = self._w.register_schema(S.full_name("Episode"), "protobuf", S.schema_bytes())
+        tid = self._w.register_schema(S.full_name("Train"), "protobuf", S.schema_bytes())
+        units = {"position_unit": S.POSITION_UNIT, "position_m_per_unit": repr(S.POSITION_M)}
+        self._ch_step = self._w.register_channel(
+            S.STEP_TOPIC,
+            "protobuf",
+            sid,
+            {**units, "float_fields": "action reward rate_bps energy_flight_j energy_compute_j: float32"},
+        )
+        self._ch_episode = self._w.register_channel(S.EPISODE_TOPIC, "protobuf", eid, units)
+        self._ch_train = self._w.register_channel(S.TRAIN_TOPIC, "protobuf", tid, {})
+        self._ch_scene = 0
+        if self.foxglove:
+            fid = self._w.register_schema(fox.SCHEMA_NAME, "jsonschema", fox.schema_bytes())
+            self._ch_scene = self._w.register_channel(S.SCENE_TOPIC, "json", fid, {})
+        seg = segment_index(p)
+        self._w.add_metadata(
+            S.METADATA_NAME,
+            {
+                "config": config_json(config),
+                "scenario": json.dumps(scenario.to_dict(), sort_keys=True, separators=(",", ":")),
+                "algo": str(algo),
+                "seed": str(self.seed),
+                "pfdrl_version": __version__,
+                "torch_version": _torch_version(),
+                "numpy_version": np.__version__,
+                "command": str(command),
+                "created_utc": "1970-01-01T00:00:00Z"
+                if self._zero_wall
+                else datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+                "record": record,
+                "segment": str(seg if seg is not None else 0),
+                "log_format": "1",
+            },
+        )
+        self.flush()
+
+    # -- context manager: always finish the file --
+    def __enter__(self) -> RunWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._w.finish()
+            self._file.flush()
+            if self._fsync:
+                os.fsync(self._file.fileno())
+        finally:
+            self._file.close()
+
+    def flush(self) -> None:
+        """Finish the open chunk and push the file to the OS (and disk, with fsync)."""
+        self._w.flush()
+        if self._fsync:
+            os.fsync(self._file.fileno())
+
+    # -- helpers --
+    def _now_ns(self) -> int:
+        return 0 if self._zero_wall else time.time_ns()
+
+    def _add(self, channel: int, log_time: int, data: bytes, publish_time: int) -> None:
+        seq = self._seq.get(channel, 0)
+        self._seq[channel] = seq + 1
+        self._w.add_message(channel, log_time, data, publish_time, seq)
+        self._last_log_time = max(self._last_log_time, log_time)
+
+    def slot_log_time(self, episode: int, t: int) -> int:
+        """Simulated ns since the run started: (k * episode_slots + t) * slot_s * 1e9."""
+        return (int(episode) * self.scenario.episode_slots + int(t)) * self._slot_ns
+
+    def episode_log_time(self, episode: int) -> int:
+        """An episode's messages sit at its end: the log time of its last slot."""
+        return self.slot_log_time(episode, self.scenario.episode_slots - 1)
+
+    def records_steps(self, episode: int) -> bool:
+        return self._every is not None and int(episode) % self._every == 0
+
+    # -- API --
+    def write_episodes(self, buf: EpisodeBuffer, wall_s: float) -> list[dict[str, Any]]:
+        """Write the buffer's E episodes in episode order (steps per record mode, then the episode
+        message of each), flush, and return the per-episode summaries as written."""
+        if self._closed:
+            raise RuntimeError("RunWriter is closed")
+        sc, T = self.scenario, buf.t
+        if T == 0:
+            raise ValueError("write_episodes: the buffer holds no slots")
+        wall = 0.0 if self._zero_wall else float(wall_s)
+        publish = self._now_ns()  # one wall-clock stamp per batch: these messages are published together
+        order = np.argsort(buf.episodes, kind="stable")
+        rec = [e for e in order.tolist() if self.records_steps(int(buf.episodes[e]))]
+        step_msgs: dict[int, list[bytes]] = {}
+        if rec:
+            sel = np.asarray(rec)
+            q = S.quantise_step(
+                *(
+                    np.swapaxes(a[:T][:, sel], 0, 1)
+                    for a in (
+                        buf.uav_xy,
+                        buf.user_xy,
+                        buf.action,
+                        buf.reward,
+                        buf.rate_bps,
+                        buf.served,
+                        buf.energy_flight_j,
+                        buf.energy_compute_j,
+                        buf.violations,
+                    )
+                )
+            )
+            flat = {k: v.reshape((len(rec) * T,) + v.shape[2:]) for k, v in q.items()}
+            msgs = encode_steps(np.repeat(buf.episodes[sel], T), np.tile(np.arange(T), len(rec)), flat)
+            for i, e in enumerate(rec):
+                step_msgs[e] = msgs[i * T : (i + 1) * T]
+        Episode = self._classes["Episode"]
+        summaries = []
+        for e in order.tolist():
+            k = int(buf.episodes[e])
+            if e in step_msgs:
+                for t, m in enumerate(step_msgs[e]):
+                    lt = self.slot_log_time(k, t)
+                    self._add(self._ch_step, lt, m, publish)
+                    if self.foxglove:
+                        self._add(
+                            self._ch_scene,
+                            lt,
+                            fox.scene_message(
+                                sc,
+                                lt,
+                                S.dequantise_xy(S.quantise_xy(buf.uav_xy[t, e])),
+                                S.dequantise_xy(S.quantise_xy(buf.user_xy[t, e])),
+                                buf.served[t, e],
+                                k,
+                                t,
+                            ),
+                            publish,
+                        )
+                self.counts[S.STEP_TOPIC] += T
+                if self.foxglove:
+                    self.counts[S.SCENE_TOPIC] += T
+            summ = S.episode_summary(
+                buf.reward[:T, e],
+                buf.rate_bps[:T, e],
+                buf.energy_flight_j[:T, e],
+                buf.energy_compute_j[:T, e],
+                buf.violations[:T, e],
+            )
+            msg = Episode(
+                episode=k,
+                phase=buf.phase,
+                env_seed=int(buf.env_seeds[e]),
+                initial_uav_xy=S.quantise_xy(buf.initial_uav_xy[e]).ravel().tolist(),
+                initial_user_xy=S.quantise_xy(buf.initial_user_xy[e]).ravel().tolist(),
+                avg_rate_bps=summ["avg_rate_bps"],
+                energy_j=summ["energy_j"].tolist(),
+                violations=summ["violations"].tolist(),
+                wall_s=wall,
+                slots=T,
+                steps_recorded=e in step_msgs,
+                **{"return": summ["return"].tolist()},
+            )
+            self._add(self._ch_episode, self.episode_log_time(k), msg.SerializeToString(), publish)
+            self.counts[S.EPISODE_TOPIC] += 1
+            summaries.append(
+                {
+                    "episode": k,
+                    "phase": buf.phase,
+                    "env_seed": int(buf.env_seeds[e]),
+                    "return": summ["return"].tolist(),
+                    "avg_rate_bps": summ["avg_rate_bps"],
+                    "energy_j": summ["energy_j"].tolist(),
+                    "violations": summ["violations"].tolist(),
+                    "wall_s": wall,
+                    "slots": T,
+                    "steps_recorded": e in step_msgs,
+                }
+            )
+        self.flush()
+        return summaries
+
+    def write_train(
+        self,
+        episode: int,
+        critic_loss: list[float],
+        actor_loss: list[float],
+        noise_std: float,
+        alpha: list[float],
+        comm_bytes: int,
+    ) -> None:
+        """Training metrics after `episode` (written to the open chunk; on disk at the next flush)."""
+        msg = self._classes["Train"](
+            episode=int(episode),
+            critic_loss=[float(x) for x in np.ravel(critic_loss)],
+            actor_loss=[float(x) for x in np.ravel(actor_loss)],
+            noise_std=float(noise_std),
+            alpha=[float(x) for x in np.ravel(alpha)],
+            comm_bytes=int(comm_bytes),
+        )
+        self._add(self._ch_train, self.episode_log_time(episode), msg.SerializeToString(), self._now_ns())
+        self.counts[S.TRAIN_TOPIC] += 1
+
+    def write_checkpoint(self, name: str, tensors: Mapping[str, Any], meta: Mapping[str, str]) -> str:
+        """Attach `checkpoint/<name>.safetensors` (safetensors only, never pickle); returns its name."""
+        from safetensors.numpy import save
+
+        if not _CHECKPOINT_NAME.match(name) or ".." in name:
+            raise ValueError(f"checkpoint name {name!r}: use letters, digits, '.', '_' and '-' only")
+        arrays: dict[str, np.ndarray] = {}
+        for key, v in tensors.items():
+            if hasattr(v, "detach"):  # a torch.Tensor, converted without importing torch here
+                v = v.detach().cpu().numpy()
+            arrays[str(key)] = np.ascontiguousarray(np.asarray(v))
+        bad = [k for k, v in meta.items() if not isinstance(k, str) or not isinstance(v, str)]
+        if bad:
+            raise TypeError(f"checkpoint meta must map str to str (bad key {bad[0]!r})")
+        data = _canonical_safetensors(save(arrays, metadata=dict(meta)))
+        full = f"{S.CHECKPOINT_PREFIX}{name}{S.CHECKPOINT_SUFFIX}"
+        self._w.flush()  # messages before the attachment stay before it in the file
+        self._w.add_attachment(
+            create_time=self._now_ns(),
+            log_time=self._last_log_time,
+            name=full,
+            media_type=S.SAFETENSORS_MEDIA_TYPE,
+            data=data,
+        )
+        self.flush()
+        self.checkpoints.append(full)
+        return full

@@ -1,0 +1,155 @@
+"""`replay --verify`: an untouched log re-simulates bit for bit; an altered one names the slot."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from pfdrl_cli.cli import main
+from pfdrl_cli.record import RunWriter, open_log
+from pfdrl_cli.record import schema as S
+from pfdrl_cli.record.verify import verify_episode, verify_log
+from pfdrl_cli.rollout import run_policy_episodes
+from pfdrl_cli.sim import POLICIES, load_scenario
+
+SC = load_scenario("smoke")
+
+
+def _log(path: Path, policy: str = "random", episodes: int = 3, record: str = "all") -> Path:
+    rng = np.random.default_rng(1)
+    with RunWriter(path, scenario=SC, algo=policy, seed=11, config={}, command="pytest", record=record) as w:
+        for _ in run_policy_episodes(
+            SC, lambda o: POLICIES[policy](o, SC, rng), episodes=episodes, num_envs=2, seed=11, writer=w
+        ):
+            pass
+    return path
+
+
+def rewrite(src: Path, dst: Path, edit: Callable[[str, bytes], bytes]) -> None:
+    """Copy an MCAP file record by record, passing every message through `edit(topic, data)`."""
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        w = Writer(g, compression=CompressionType.ZSTD)
+        w.start()
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        topics: dict[int, str] = {}
+        for rec in StreamReader(f).records:
+            if isinstance(rec, Schema) and rec.id not in schema_ids:
+                schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel) and rec.id not in channel_ids:
+                channel_ids[rec.id] = w.register_channel(
+                    rec.topic, rec.message_encoding, schema_ids[rec.schema_id], rec.metadata
+                )
+                topics[rec.id] = rec.topic
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, rec.metadata)
+            elif isinstance(rec, Message):
+                w.add_message(
+                    channel_ids[rec.channel_id],
+                    rec.log_time,
+                    edit(topics[rec.channel_id], rec.data),
+                    rec.publish_time,
+                    rec.sequence,
+                )
+            elif isinstance(rec, Attachment):
+                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+        w.finish()
+
+
+def _alter_action(episode: int, slot: int, uav: int, delta: float) -> Callable[[str, bytes], bytes]:
+    Step = S.message_classes()["Step"]
+
+    def edit(topic: str, data: bytes) -> bytes:
+        if topic != S.STEP_TOPIC:
+            return data
+        m = Step.FromString(data)
+        if m.episode == episode and m.t == slot:
+            m.action[2 * uav] = float(np.float32(m.action[2 * uav] - delta))
+            return m.SerializeToString()
+        return data
+
+    return edit
+
+
+def test_untouched_log_is_bit_identical(tmp_path):
+    log = open_log(_log(tmp_path / "run.mcap"))
+    report = verify_log(log)
+    assert report["ok"] and report["verified"] == 3 and report["failed"] == 0
+    assert all(r["ok"] and r["slots"] == SC.episode_slots for r in report["results"])
+
+
+def test_altered_action_names_its_slot(tmp_path):
+    src = _log(tmp_path / "run.mcap", policy="nearest")
+    dst = tmp_path / "altered.mcap"
+    rewrite(src, dst, lambda topic, data: data)
+    assert verify_log(open_log(dst))["ok"]  # the copy itself is faithful
+    rewrite(src, dst, _alter_action(episode=1, slot=7, uav=0, delta=0.5))
+    log = open_log(dst)
+    r = verify_episode(log, 1)
+    assert not r["ok"] and r["slot"] == 7
+    # the UAV flew somewhere else than the logged position says
+    assert r["field"] == "uav_xy" and r["detail"]["index"][0] == 0
+    assert verify_episode(log, 0)["ok"] and verify_episode(log, 2)["ok"]
+    report = verify_log(log)
+    assert not report["ok"] and report["failed"] == 1
+
+
+def test_altered_reward_is_found(tmp_path):
+    src = _log(tmp_path / "run.mcap", policy="hover")
+    dst = tmp_path / "altered.mcap"
+    Step = S.message_classes()["Step"]
+
+    def edit(topic: str, data: bytes) -> bytes:
+        m = Step.FromString(data) if topic == S.STEP_TOPIC else None
+        if m is not None and m.episode == 2 and m.t == 13:
+            m.reward[1] = np.nextafter(np.float32(m.reward[1]), np.float32(2))  # one ulp of float32
+            return m.SerializeToString()
+        return data
+
+    rewrite(src, dst, edit)
+    r = verify_episode(open_log(dst), 2)
+    assert (r["ok"], r["slot"], r["field"], r["detail"]["index"]) == (False, 13, "reward", [1])
+
+
+def test_cli_verify(tmp_path, capsys):
+    src = _log(tmp_path / "run.mcap", policy="nearest")
+    assert main(["replay", str(src), "--verify", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["ok"] and out["verified"] == 3
+    assert main(["replay", str(src), "--verify"]) == 0
+    assert "bit-identical" in capsys.readouterr().out
+    dst = tmp_path / "altered.mcap"
+    rewrite(src, dst, _alter_action(episode=2, slot=11, uav=1, delta=0.4))
+    assert main(["replay", str(dst), "--verify", "--json"]) == 1
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
+    bad = [r for r in out["results"] if not r["ok"]]
+    assert [(r["episode"], r["slot"]) for r in bad] == [(2, 11)]
+    err = cap.err.strip().splitlines()
+    assert len(err) == 1 and "slot 11" in err[0] and "Traceback" not in cap.err
+    assert main(["replay", str(dst), "--verify", "--episode", "0"]) == 0
+    capsys.readouterr()
+    assert main(["replay", str(dst), "--verify", "--episode", "2"]) == 1
+    cap = capsys.readouterr()
+    assert "differs at slot 11" in cap.out
+
+
+def test_verify_summary_only_log_is_a_usage_error(tmp_path, capsys):
+    src = _log(tmp_path / "run.mcap", record="summary")
+    assert main(["replay", str(src), "--verify"]) == 2
+    err = capsys.readouterr().err
+    assert "no episode has recorded slots" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("record", ["every:2"])
+def test_verify_every_k(tmp_path, record):
+    log = open_log(_log(tmp_path / "run.mcap", episodes=5, record=record))
+    report = verify_log(log)
+    assert report["ok"] and [r["episode"] for r in report["results"]] == [0, 2, 4]
