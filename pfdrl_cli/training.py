@@ -103,7 +103,7 @@ class RunLock:
         except BlockingIOError:
             os.close(self._fd)
             self._fd = None
-            raise UsageError(f"--out {self.path.parent}: another pfdrl process is training into this directory") from None
+            raise UsageError(f"--out {self.path.parent}: another pfdrl process is training into it") from None
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -220,7 +220,8 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
                 batch_metrics.append(metrics)
                 for k in range(E):
                     w.write_train(first + k, critic_loss=metrics["critic_loss"], actor_loss=metrics["actor_loss"],
-                                  noise_std=noise_std, alpha=metrics["alpha"], comm_bytes=metrics["comm_bytes"] if k == 0 else 0)
+                                  noise_std=noise_std, alpha=metrics["alpha"],
+                                  comm_bytes=metrics["comm_bytes"] if k == 0 else 0)
                 r.episodes_done += E
             ckpt = None
             done_all = runs[0].episodes_done >= spec.episodes
@@ -229,7 +230,8 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
             for r in runs:
                 yield EpisodeEvent(r.index, r.run_dir, r.episodes_done, spec.episodes, batch_summaries[r.index],
                                    batch_metrics[r.index], noise_std, wall, ckpt)
-        if status == "interrupted" and runs[0].episodes_done and runs[0].last_checkpoint != f"ep{runs[0].episodes_done}":
+        unsaved = runs[0].last_checkpoint != f"ep{runs[0].episodes_done}"
+        if status == "interrupted" and runs[0].episodes_done and unsaved:
             _checkpoint(learner, runs, writers, env_steps, spec, time.perf_counter() - t_start)
         total = time.perf_counter() - t_start
         for r in runs:
@@ -294,9 +296,18 @@ def _checkpoint(learner: Any, runs: list[_Run], writers: list[Any], env_steps: i
     return name
 
 
+# State-dict entries with a leading run axis [R, ...]; everything else is shared by the R runs
+# (Adam's step count, counters, the config and obs_index, the buffer's ring position).
+_PER_RUN_PREFIXES = ("actor.", "critic.", "adam.actor.exp_avg", "adam.critic.exp_avg", "alpha", "rng.keys",
+                     "meta.seeds", "buffer.state", "buffer.action", "buffer.reward", "buffer.next_state",
+                     "buffer.terminated")
+
+
 def _single_run(sd: dict[str, Any], r: _Run, learner: Any) -> dict[str, Any]:
     """Run r's slice of a stacked state dict, shaped as a learner with R = 1 would save it."""
-    return learner.run_state_dict(sd, r.index) if learner.R > 1 else sd
+    if learner.R == 1:
+        return sd
+    return {k: (v[r.index : r.index + 1].clone() if k.startswith(_PER_RUN_PREFIXES) else v) for k, v in sd.items()}
 
 
 def _resume(learner: Any, runs: list[_Run]) -> int:
@@ -316,7 +327,9 @@ def _resume(learner: Any, runs: list[_Run]) -> int:
             meta = _safetensors_metadata(data)
         except (SafetensorError, ValueError) as e:
             raise DataError(f"{path}: not a valid safetensors resume file ({e})") from None
-        learner.load_run_state_dict(sd, r.index) if learner.R > 1 else learner.load_state_dict(sd)
+        if learner.R > 1:
+            raise UsageError("resume trains one run at a time (R = 1)")
+        learner.load_state_dict(sd)
         r.episodes_done = int(meta["episodes_done"])
         r.last_checkpoint = meta["checkpoint"]
         r.restore_seed_streams(int(meta["episodes_spawned"]), json.loads(meta["noise_rng"]))

@@ -21,7 +21,7 @@ def test_state_and_truncation():
     obs, _ = env.reset(seed=3)
     assert env.state().shape == (env.scenario.state_dim,)
     np.testing.assert_array_equal(obs["uav_0"][:2], env.state()[:2])
-    for t in range(env.scenario.episode_slots):
+    for _ in range(env.scenario.episode_slots):
         _, rew, term, trunc, _ = env.step({a: np.zeros(2, np.float32) for a in env.agents})
     assert all(trunc.values()) and not any(term.values())
     assert env.agents == []

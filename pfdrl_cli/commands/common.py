@@ -41,7 +41,7 @@ def parse_int_list(value: str, option: str, minimum: int = 1) -> list[int]:
         try:
             v = int(part)
         except ValueError:
-            raise UsageError(f"{option}: '{part}' is not an integer (expected a comma-separated list like 30,45)") from None
+            raise UsageError(f"{option}: '{part}' is not an integer (expected a list like 30,45)") from None
         if v < minimum:
             raise UsageError(f"{option}: {v} must be >= {minimum}")
         out.append(v)

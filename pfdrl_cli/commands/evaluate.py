@@ -41,8 +41,15 @@ def command(
     envs: int | None = typer.Option(
         None, "--envs", help="Episodes stepped in parallel. [default: min(episodes, 16)]"
     ),
-    seed: int = typer.Option(
-        0, "--seed", help="Run seed: fixes every episode's world and the random policy."
+    seed: int | None = typer.Option(
+        None, "--seed", help="Run seed: fixes every episode's world and the random policy. "
+        "[default: 0 for baselines; the training seed + 1000000 for a trained RUN, worlds it never trained on]"
+    ),
+    checkpoint: str | None = typer.Option(
+        None, "--checkpoint", help="Checkpoint of RUN to evaluate, e.g. ep100. [default: the latest]"
+    ),
+    against: str | None = typer.Option(
+        None, "--against", help="With RUN: also evaluate these baselines on the same worlds, e.g. random,nearest."
     ),
     out: Path | None = typer.Option(
         None,
@@ -58,8 +65,12 @@ def command(
     json_out: bool = typer.Option(False, "--json", help="Print the results as one JSON document on stdout."),
 ) -> None:
     if run is not None:
+        if policy is not None or scenario is not None or users is not None:
+            raise UsageError("give either a trained RUN or --policy (with --scenario/--users), not both")
         result = evaluate_trained(
             run,
+            checkpoint=checkpoint,
+            against=against,
             episodes=episodes,
             envs=envs,
             seed=seed,
@@ -71,13 +82,15 @@ def command(
     else:
         if policy is None:
             raise UsageError("give a trained RUN (directory or .mcap) or --policy random|hover|nearest")
+        if checkpoint is not None or against is not None:
+            raise UsageError("--checkpoint and --against need a trained RUN")
         result = evaluate_baseline(
             policy,
             scenario=scenario,
             users=users,
             episodes=episodes,
             envs=envs,
-            seed=seed,
+            seed=0 if seed is None else seed,
             out=out,
             record=record,
             foxglove=foxglove,
@@ -86,9 +99,73 @@ def command(
     render(result, json_out)
 
 
-def evaluate_trained(run: str, **_: Any) -> dict[str, Any]:
-    """Greedy evaluation of a trained run's checkpoint (wraps its actor as a policy_fn)."""
-    raise UsageError("evaluating a trained run needs the learners (pfdrl train)")
+TRAINED_SEED_OFFSET = 1_000_000  # evaluation worlds never coincide with training episodes
+
+
+def evaluate_trained(
+    run: str,
+    *,
+    checkpoint: str | None,
+    against: str | None,
+    episodes: int,
+    envs: int | None,
+    seed: int | None,
+    out: Path | None,
+    record: str,
+    foxglove: bool,
+    json_out: bool,
+) -> dict[str, Any]:
+    """Greedy evaluation of a trained run's checkpoint (its actor wrapped as a policy_fn)."""
+    from pfdrl_cli.evaluation import load_trained_policy
+    from pfdrl_cli.record import parse_record_mode
+
+    check_range(episodes, "--episodes", lo=1)
+    if envs is not None:
+        check_range(envs, "--envs", lo=1)
+    parse_record_mode(record)
+    path = Path(run)
+    if not path.exists():
+        raise UsageError(f"RUN {path}: no such file or directory")
+    baselines = _parse_against(against)
+    trained = load_trained_policy(path, checkpoint)
+    sc = trained.scenario
+    eval_seed = trained.seed + TRAINED_SEED_OFFSET if seed is None else seed
+    check_range(eval_seed, "--seed", lo=0)
+    label = f"{sc.name}-eval"
+    config = {"command": "evaluate", "run": str(path), "checkpoint": trained.checkpoint, "episodes": episodes,
+              "num_envs": envs, "seed": eval_seed, "record": record, "train_config": trained.config}
+    cmd = f"pfdrl evaluate {path} --checkpoint {trained.checkpoint} --episodes {episodes} --seed {eval_seed}"
+    result = run_evaluation(sc, trained.policy, algo=trained.algo, label=label, episodes=episodes, envs=envs,
+                            seed=eval_seed, out=out, record=record, foxglove=foxglove, config=config, command=cmd,
+                            json_out=json_out)
+    result["checkpoint"] = trained.checkpoint
+    result["trained_run"] = str(path)
+    if baselines:
+        from pfdrl_cli.rollout import aggregate, run_policy_episodes
+        from pfdrl_cli.sim import POLICIES
+
+        result["against"] = {}
+        for name in baselines:  # the same worlds (episode seeds) as the trained policy, not logged
+            rng = np.random.default_rng(np.random.SeedSequence([eval_seed, 0x706F6C]))
+            base = POLICIES[name]
+            summaries: list[dict[str, Any]] = []
+            for event in run_policy_episodes(sc, lambda o, b=base, g=rng: b(o, sc, g), episodes=episodes,
+                                             num_envs=result["num_envs"], seed=eval_seed, writer=None, phase="eval"):
+                summaries.extend(event["summaries"])
+            result["against"][name] = aggregate(summaries)
+    return result
+
+
+def _parse_against(against: str | None) -> list[str]:
+    if against is None:
+        return []
+    names = [a.strip() for a in against.split(",") if a.strip()]
+    for a in names:
+        if a not in POLICY_NAMES:
+            raise UsageError(f"--against: unknown policy '{a}' (allowed: {', '.join(POLICY_NAMES)})")
+    if not names:
+        raise UsageError("--against: empty list")
+    return names
 
 
 def resolve_scenario(scenario: str | None, users: int | None) -> Any:
@@ -271,6 +348,8 @@ def render(result: dict[str, Any], json_out: bool) -> None:
     table.add_row("violations per episode (all UAVs)", f"{result['violations']:.2f}")
     for n, r in enumerate(result["per_uav_return"]):
         table.add_row(f"return of UAV {n}", f"{r:.3f}")
+    for name, st in result.get("against", {}).items():
+        table.add_row(f"{name}: mean return / 6a", f"{st['mean_return']:.3f} / {st['avg_rate_bps'] / 1e6:.3f} Mbit/s")
     table.add_row("log", result["log"])
     (stderr if json_out else stdout).print(table)
     if json_out:

@@ -106,7 +106,8 @@ def command(
         run_dir = prepare_out_dir(out or default_run_dir(sc.name, algo, seed), resume=False)
         from pfdrl_cli.training import TrainSpec
 
-        spec = TrainSpec(scenario=sc, learner=cfg, episodes=episodes or DEFAULT_EPISODES, seeds=(seed,), run_dirs=(run_dir,),
+        spec = TrainSpec(scenario=sc, learner=cfg, episodes=episodes or DEFAULT_EPISODES, seeds=(seed,),
+                         run_dirs=(run_dir,),
                          num_envs=envs, record=record, checkpoint_every=checkpoint_every, foxglove=foxglove,
                          command=" ".join(["pfdrl", *sys.argv[1:]]), preset=preset)
     result = run_with_progress(spec, json_out)

@@ -227,7 +227,7 @@ def _check_geometry(sc: Scenario, source: str) -> None:
     from pfdrl_cli.sim.physics import initial_uav_xy  # local: physics imports this module
 
     L = sc.area_m
-    for i, (x, y, r) in enumerate(sc.obstacles):
+    for i, (x, y, _r) in enumerate(sc.obstacles):
         if not (0 <= x <= L and 0 <= y <= L):
             raise UsageError(f"{_where(source, f'obstacles[{i}]')} centre ({x}, {y}) is outside the area [0, {L}]^2")
     for i, h in enumerate(sc.hotspots):

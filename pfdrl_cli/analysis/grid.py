@@ -1,0 +1,130 @@
+"""The experiment grid of `pfdrl compare`: cells (one run each), their directories and result files.
+
+A cell is one ordinary training run: scenario x algorithm (x alpha for pf-maddpg) x seed. Its run
+directory is `<out>/<scenario>/<label>/s<seed>` and holds the usual run.mcap, summary.json and
+resume.safetensors plus `results.json`: the compact per-episode results from which the whole
+report can be rebuilt without the MCAP logs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pfdrl_cli.errors import DataError
+
+RESULTS_FILE = "results.json"
+RESULTS_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Cell:
+    scenario: str  # preset name or TOML path
+    scenario_label: str  # directory-safe name, e.g. paper-30 or paper-30-h0.5
+    users: int | None
+    heterogeneity: float | None
+    algo: str
+    alpha: float | None  # None: the learner default (0.7) or not applicable
+    seed: int
+    episodes: int
+    preset: str
+
+    @property
+    def label(self) -> str:
+        return f"{self.algo}-a{self.alpha:g}" if self.alpha is not None else self.algo
+
+    def run_dir(self, out: Path) -> Path:
+        return out / self.scenario_label / self.label / f"s{self.seed}"
+
+    def group_key(self) -> tuple[Any, ...]:
+        """Cells that differ only in seed can train as one batched learner."""
+        return (self.scenario, self.users, self.heterogeneity, self.algo, self.alpha, self.episodes, self.preset)
+
+
+def expand_grid(*, scenarios: list[tuple[str, str, int | None, float | None]], algos: list[str], seeds: list[int],
+                alphas: list[float] | None, episodes: int, preset: str) -> list[Cell]:
+    """scenarios: (scenario, label, users, heterogeneity). Alphas multiply pf-maddpg only."""
+    cells = []
+    for sc, label, users, het in scenarios:
+        for algo in algos:
+            algo_alphas: list[float | None] = list(alphas) if (alphas and algo == "pf-maddpg") else [None]
+            for alpha in algo_alphas:
+                for seed in seeds:
+                    cells.append(Cell(sc, label, users, het, algo, alpha, seed, episodes, preset))
+    return cells
+
+
+def write_results(run_dir: Path, cell: Cell, episodes: list[dict[str, Any]], wall_s: float,
+                  extra: dict[str, Any]) -> Path:
+    """The compact per-run result file (atomic write)."""
+    data = {
+        "version": RESULTS_VERSION,
+        "cell": asdict(cell),
+        "label": cell.label,
+        "wall_s": round(float(wall_s), 3),
+        "episode": [int(e["episode"]) for e in episodes],
+        "return": [[round(float(x), 6) for x in e["return"]] for e in episodes],
+        "avg_rate_bps": [round(float(e["avg_rate_bps"]), 3) for e in episodes],
+        "energy_j": [[round(float(x), 3) for x in e["energy_j"]] for e in episodes],
+        "violations": [[int(x) for x in e["violations"]] for e in episodes],
+        **extra,
+    }
+    path = run_dir / RESULTS_FILE
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, separators=(",", ":")))
+    os.replace(tmp, path)
+    return path
+
+
+@dataclass(frozen=True)
+class RunResult:
+    cell: Cell
+    path: Path
+    returns: np.ndarray  # [T, N] per-UAV episode return
+    avg_rate_bps: np.ndarray  # [T]
+    energy_j: np.ndarray  # [T, N]
+    violations: np.ndarray  # [T, N]
+    wall_s: float
+    alpha_trace: np.ndarray | None  # [T, N] learned alpha (apf-maddpg) when recorded
+
+    @property
+    def curve(self) -> np.ndarray:
+        """[T] mean per-UAV return per episode (what the paper's Fig. 2 plots)."""
+        return self.returns.mean(axis=1)
+
+
+def read_results(path: Path) -> RunResult:
+    try:
+        d = json.loads(path.read_text())
+        cell = Cell(**d["cell"])
+        returns = np.asarray(d["return"], dtype=np.float64)
+        res = RunResult(cell=cell, path=path, returns=returns,
+                        avg_rate_bps=np.asarray(d["avg_rate_bps"], dtype=np.float64),
+                        energy_j=np.asarray(d["energy_j"], dtype=np.float64),
+                        violations=np.asarray(d["violations"], dtype=np.int64), wall_s=float(d["wall_s"]),
+                        alpha_trace=np.asarray(d["alpha"], dtype=np.float64) if d.get("alpha") else None)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise DataError(f"{path}: not a pfdrl results file ({type(e).__name__}: {e})") from None
+    if returns.ndim != 2 or len(returns) == 0:
+        raise DataError(f"{path}: results file holds no episodes")
+    return res
+
+
+def find_results(paths: list[Path]) -> list[Path]:
+    """All results.json files under the given directories (or the files themselves)."""
+    found: list[Path] = []
+    for p in paths:
+        if p.is_file() and p.name == RESULTS_FILE:
+            found.append(p)
+        elif p.is_dir():
+            found.extend(sorted(p.rglob(RESULTS_FILE)))
+        elif not p.exists():
+            from pfdrl_cli.errors import UsageError
+
+            raise UsageError(f"--from {p}: no such file or directory")
+    return found

@@ -1,0 +1,283 @@
+"""Build the compare report (Table 1, Figs 2-4) from compact results files alone.
+
+`build_report(results)` returns a JSON-ready dict; `write_report(report, out)` writes report.json,
+report.md and curves.csv; `write_figures(results, report, out)` draws the PNG figures (extra
+[plot]). Definitions are in docs/compare.md.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import defaultdict
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pfdrl_cli.analysis import metrics as mt
+from pfdrl_cli.analysis.grid import RunResult
+
+BASELINES = ("maddpg", "f-maddpg")
+
+
+def reference() -> dict[str, Any]:
+    return json.loads((resources.files("pfdrl_cli") / "data" / "reference" / "paper.json").read_text())
+
+
+def _pf_label(labels: list[str]) -> str | None:
+    """Table 1's PF-MADDPG: the default alpha (0.7) run, else alpha 0.7 of a sweep, else any."""
+    for cand in ("pf-maddpg", "pf-maddpg-a0.7"):
+        if cand in labels:
+            return cand
+    pf = [lb for lb in labels if lb.startswith("pf-maddpg")]
+    return pf[0] if pf else None
+
+
+def _group_stats(runs: list[RunResult], convergence: str, target: float | None) -> dict[str, Any]:
+    curves = [r.curve for r in runs]
+    T = min(len(c) for c in curves)
+    curves = [c[:T] for c in curves]
+    final = np.array([mt.final_return(c) for c in curves])
+    if convergence == "threshold" and target is not None:
+        conv = [mt.threshold_episode(c, target) for c in curves]
+    else:
+        conv = [mt.convergence_episode(c).episode for c in curves]
+    k = max(1, int(round(T * 0.1)))
+    per_uav = np.array([r.returns[:T][-k:].mean(axis=0) for r in runs])  # [S, N]
+    rate = np.array([r.avg_rate_bps[:T][-k:].mean() for r in runs])
+    energy = np.array([r.energy_j[:T][-k:].sum(axis=1).mean() for r in runs])
+    viol = np.array([r.violations[:T][-k:].sum(axis=1).mean() for r in runs])
+    blocks = np.array([mt.block_means(c) for c in curves])  # [S, P]
+    conv_vals = np.array([c for c in conv if c is not None], dtype=np.float64)
+    out: dict[str, Any] = {
+        "seeds": [r.cell.seed for r in runs],
+        "episodes": T,
+        "final_return": mt.summarize(final),
+        "final_return_per_seed": final.tolist(),
+        "convergence_episode": mt.summarize(conv_vals) if len(conv_vals) else {"n": 0},
+        "convergence_per_seed": conv,
+        "per_uav_return": per_uav.mean(axis=0).tolist(),
+        "per_uav_return_per_seed": per_uav.tolist(),
+        "avg_rate_bps": mt.summarize(rate),
+        "energy_j": mt.summarize(energy),
+        "violations": mt.summarize(viol),
+        "curve_blocks": {"mean": blocks.mean(0).tolist(), "min": blocks.min(0).tolist(), "max": blocks.max(0).tolist()},
+        "wall_s": float(sum(r.wall_s for r in runs)),
+        "algo": runs[0].cell.algo,
+        "alpha": runs[0].cell.alpha,
+    }
+    if runs[0].alpha_trace is not None:
+        out["alpha_final"] = np.mean([r.alpha_trace[-1] for r in runs if r.alpha_trace is not None], axis=0).tolist()
+    return out
+
+
+def _pair(new: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
+    fn, fb = np.array(new["final_return_per_seed"]), np.array(base["final_return_per_seed"])
+    g, lo, hi = mt.gain_ci(fn, fb, "return")
+    cn = np.array([c for c in new["convergence_per_seed"] if c is not None], dtype=np.float64)
+    cb = np.array([c for c in base["convergence_per_seed"] if c is not None], dtype=np.float64)
+    res: dict[str, Any] = {
+        "return_gain": g, "return_gain_ci": [lo, hi],
+        "probability_of_improvement": mt.probability_of_improvement(fn, fb),
+        "converged_seeds": [int(len(cn)), int(len(cb))],
+    }
+    if len(cn) and len(cb) and cn.mean() > 0:
+        cg, clo, chi = mt.gain_ci(cn, cb, "convergence")
+        res.update(convergence_gain=cg, convergence_gain_ci=[clo, chi])
+    else:
+        res.update(convergence_gain=None, convergence_gain_ci=None)
+    un, ub = np.array(new["per_uav_return_per_seed"]), np.array(base["per_uav_return_per_seed"])
+    res["per_uav_return_gain"] = [mt.return_gain(float(un[:, n].mean()), float(ub[:, n].mean()))
+                                  for n in range(un.shape[1])]
+    res["per_uav_return_gain_ci"] = [list(mt.gain_ci(un[:, n], ub[:, n], "return")[1:]) for n in range(un.shape[1])]
+    return res
+
+
+def build_report(results: list[RunResult], convergence: str = "relative") -> dict[str, Any]:
+    by_sc: dict[str, dict[str, list[RunResult]]] = defaultdict(lambda: defaultdict(list))
+    for r in results:
+        by_sc[r.cell.scenario_label][r.cell.label].append(r)
+    ref = reference()
+    scenarios: dict[str, Any] = {}
+    for sc_label, groups in sorted(by_sc.items()):
+        for runs in groups.values():
+            runs.sort(key=lambda r: r.cell.seed)
+        target = None
+        if convergence == "threshold":  # the lowest final level that every algorithm reaches
+            target = min(float(np.mean([mt.final_return(r.curve) for r in runs])) for runs in groups.values())
+        stats = {label: _group_stats(runs, convergence, target) for label, runs in sorted(groups.items())}
+        labels = list(stats)
+        pf = _pf_label(labels)
+        table1 = {}
+        if pf is not None:
+            for base in BASELINES:
+                if base in stats:
+                    table1[base] = _pair(stats[pf], stats[base])
+        pairs = {f"{a} vs {b}": {"probability_of_improvement": mt.probability_of_improvement(
+            np.array(stats[a]["final_return_per_seed"]), np.array(stats[b]["final_return_per_seed"])),
+            "return_gain": mt.return_gain(stats[a]["final_return"]["mean"], stats[b]["final_return"]["mean"])}
+            for a in labels for b in labels if a != b}
+        alpha_sweep = {str(stats[lb]["alpha"]): stats[lb]["final_return"] for lb in labels
+                       if lb.startswith("pf-maddpg-a")}
+        users = results_users(groups)
+        scenarios[sc_label] = {
+            "users": users,
+            "pf_label": pf,
+            "convergence_target": target,
+            "algorithms": stats,
+            "table1": table1,
+            "pairs": pairs,
+            "alpha_sweep": alpha_sweep,
+            "paper_table1": ref["table1"].get(str(users)) if users is not None else None,
+        }
+    return {"convergence": convergence, "scenarios": scenarios, "reference": ref,
+            "runs": len(results), "wall_s": float(sum(r.wall_s for r in results))}
+
+
+def results_users(groups: dict[str, list[RunResult]]) -> int | None:
+    for runs in groups.values():
+        for r in runs:
+            if r.cell.users is not None:
+                return int(r.cell.users)
+            sc = r.cell.scenario
+            if sc.startswith("paper-") and sc[6:].isdigit():
+                return int(sc[6:])
+    return None
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:+.1f}%"
+
+
+def _ci(ci: list[float] | None) -> str:
+    return "" if not ci else f" [{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]"
+
+
+def render_markdown(report: dict[str, Any], command: str = "", wall_s: float | None = None) -> str:
+    lines = ["# pfdrl compare report", ""]
+    if command:
+        lines += [f"Command: `{command}`", ""]
+    if wall_s is not None:
+        lines += [f"Wall time: {wall_s:.1f} s (training time summed over runs: {report['wall_s']:.1f} s)", ""]
+    lines += ["Definitions (docs/compare.md): average return = mean episode return per UAV over the last 10% of "
+              "episodes; T_conv = first episode of the first 10-episode block from which the curve stays past 90% "
+              f"of its rise and whose tail stays within ±5% (`--convergence {report['convergence']}`); return gain = "
+              "(R_pf - R_base)/|R_base|; convergence-rate gain = T_base/T_pf - 1; 95% percentile-bootstrap CIs over "
+              "seeds; P(improvement) = Mann-Whitney U / (n m).", ""]
+    for sc_label, s in report["scenarios"].items():
+        lines += [f"## {sc_label}" + (f" ({s['users']} users)" if s["users"] else ""), ""]
+        lines += ["| algorithm | seeds | average return (95% CI) | IQM | T_conv (converged) | objective 6a (Mbit/s) "
+                  "| violations/episode |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for label, st in s["algorithms"].items():
+            fr, ce = st["final_return"], st["convergence_episode"]
+            conv = f"{ce['mean']:.0f} ({ce['n']}/{len(st['seeds'])})" if ce.get("n") else f"- (0/{len(st['seeds'])})"
+            lines.append(f"| {label} | {fr['n']} | {fr['mean']:.2f} [{fr['ci_low']:.2f}, {fr['ci_high']:.2f}] | "
+                         f"{fr['iqm']:.2f} | {conv} | {st['avg_rate_bps']['mean'] / 1e6:.3f} | "
+                         f"{st['violations']['mean']:.1f} |")
+        lines.append("")
+        if s["table1"]:
+            paper = s.get("paper_table1") or {}
+            lines += [f"Table 1 layout: {s['pf_label']} against each baseline (paper's numbers alongside).", "",
+                      "| baseline | return gain [95% CI] | paper | convergence-rate gain [95% CI] | paper "
+                      "| P(improvement) |", "| --- | --- | --- | --- | --- | --- |"]
+            for base, p in s["table1"].items():
+                pp = paper.get(base, {})
+                lines.append(f"| {base} | {_pct(p['return_gain'])}{_ci(p['return_gain_ci'])} | "
+                             f"{_pct(pp.get('return_gain'))} | {_pct(p['convergence_gain'])}"
+                             f"{_ci(p['convergence_gain_ci'])} | {_pct(pp.get('convergence_gain'))} | "
+                             f"{p['probability_of_improvement']:.2f} |")
+            lines.append("")
+            if "maddpg" in s["table1"]:
+                g = s["table1"]["maddpg"]["per_uav_return_gain"]
+                lines += ["Per-UAV local return gain over MADDPG (Fig. 3; the paper: 13-18%): "
+                          + ", ".join(f"UAV {n}: {_pct(x)}" for n, x in enumerate(g)), ""]
+        if s["alpha_sweep"]:
+            lines += ["Alpha sweep (Fig. 4; the paper's best: 0.7):", "", "| alpha (L:G) | average return [95% CI] |",
+                      "| --- | --- |"]
+            for a, fr in sorted(s["alpha_sweep"].items(), key=lambda kv: float(kv[0])):
+                ratio = f"{round(10 * float(a))}:{10 - round(10 * float(a))}"
+                lines.append(f"| {a} ({ratio}) | {fr['mean']:.2f} [{fr['ci_low']:.2f}, {fr['ci_high']:.2f}] |")
+            lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(report: dict[str, Any], results: list[RunResult], out: Path, command: str = "",
+                 wall_s: float | None = None) -> dict[str, Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"report.json": out / "report.json", "report.md": out / "report.md", "curves.csv": out / "curves.csv"}
+    full = {**report, "command": command, "compare_wall_s": wall_s}
+    paths["report.json"].write_text(json.dumps(full, indent=1, default=float))
+    paths["report.md"].write_text(render_markdown(report, command, wall_s))
+    with open(paths["curves.csv"], "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["scenario", "label", "algo", "alpha", "seed", "episode", "mean_return", "avg_rate_bps"])
+        for r in results:
+            for t, (ret, rate) in enumerate(zip(r.curve, r.avg_rate_bps, strict=True)):
+                w.writerow([r.cell.scenario_label, r.cell.label, r.cell.algo, r.cell.alpha, r.cell.seed, t,
+                            f"{ret:.6f}", f"{rate:.1f}"])
+    return paths
+
+
+def write_figures(report: dict[str, Any], out: Path) -> list[Path]:
+    """Fig. 2 (curves, mean and min-max band), Fig. 3 (per-UAV return), Fig. 4 (alpha sweep)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        from pfdrl_cli.errors import UsageError
+
+        raise UsageError("figures need matplotlib: pip install 'pfdrl[plot]' (or pass --no-figures)") from None
+    paths = []
+    for sc_label, s in report["scenarios"].items():
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for label, st in s["algorithms"].items():
+            cb = st["curve_blocks"]
+            x = np.arange(len(cb["mean"])) * mt.BLOCK
+            ax.plot(x, cb["mean"], label=label)
+            ax.fill_between(x, cb["min"], cb["max"], alpha=0.2)
+        ax.set_xlabel("training episode")
+        ax.set_ylabel("return per UAV (mean of 10 episodes)")
+        ax.set_title(f"Fig. 2: {sc_label} ({len(next(iter(s['algorithms'].values()))['seeds'])} seeds, min-max band)")
+        ax.legend()
+        fig.tight_layout()
+        p = out / f"fig2_curves_{sc_label}.png"
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        paths.append(p)
+        if s["pf_label"] and "maddpg" in s["algorithms"]:
+            pf, base = s["algorithms"][s["pf_label"]], s["algorithms"]["maddpg"]
+            n = len(pf["per_uav_return"])
+            fig, ax = plt.subplots(figsize=(6, 4))
+            xs = np.arange(n)
+            ax.bar(xs - 0.2, base["per_uav_return"], 0.4, label="maddpg")
+            ax.bar(xs + 0.2, pf["per_uav_return"], 0.4, label=s["pf_label"])
+            ax.set_xticks(xs, [f"UAV {i}" for i in range(n)])
+            ax.set_ylabel("local return per episode (last 10%)")
+            ax.set_title(f"Fig. 3: per-UAV local return, {sc_label}")
+            ax.legend()
+            fig.tight_layout()
+            p = out / f"fig3_per_uav_{sc_label}.png"
+            fig.savefig(p, dpi=120)
+            plt.close(fig)
+            paths.append(p)
+        sweep = {lb: st for lb, st in s["algorithms"].items() if lb.startswith("pf-maddpg-a") or lb == "maddpg"}
+        if len(sweep) > 1 and any(lb.startswith("pf-maddpg-a") for lb in sweep):
+            fig, ax = plt.subplots(figsize=(7, 4))
+            for lb, st in sweep.items():
+                cb = st["curve_blocks"]
+                name = lb if lb == "maddpg" else (lambda a: f"L:G {round(10 * a)}:{10 - round(10 * a)}")(st["alpha"])
+                ax.plot(np.arange(len(cb["mean"])) * mt.BLOCK, cb["mean"], label=name)
+            ax.set_xlabel("training episode")
+            ax.set_ylabel("return per UAV (mean of 10 episodes)")
+            ax.set_title(f"Fig. 4: mixing weight alpha, {sc_label}")
+            ax.legend()
+            fig.tight_layout()
+            p = out / f"fig4_alpha_{sc_label}.png"
+            fig.savefig(p, dpi=120)
+            plt.close(fig)
+            paths.append(p)
+    return paths

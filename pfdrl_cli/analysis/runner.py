@@ -1,0 +1,190 @@
+"""Run the cells of a compare grid: a local process pool (default) or Ray tasks.
+
+Work is split into tasks. Fresh cells that differ only in seed form one task trained as one
+batched learner (`--batch-runs auto`: parameters [R * N, ...], R x E environments, one optimiser
+step for all; each run keeps its own seeds, log and federated aggregation). A cell that was
+interrupted (it has resume.safetensors) resumes alone; a finished cell (results.json for the
+requested episodes) is skipped; a cell killed before its first checkpoint restarts from scratch.
+Every task runs in a worker process and returns one status row per cell, so one failed run is
+reported while the others go on.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+import traceback
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from pfdrl_cli.analysis.grid import RESULTS_FILE, Cell, write_results
+
+
+@dataclass(frozen=True)
+class Task:
+    cells: tuple[Cell, ...]
+    out: str
+    resume: bool
+    threads: int
+    command: str
+    num_envs: int
+    record: str
+    checkpoint_every: int
+    personalize: str | None = None
+
+
+def cell_state(cell: Cell, out: Path) -> str:
+    """'done' | 'resume' | 'fresh' for a cell's run directory."""
+    d = cell.run_dir(out)
+    res = d / RESULTS_FILE
+    if res.is_file():
+        import json
+
+        try:
+            if json.loads(res.read_text())["cell"]["episodes"] == cell.episodes:
+                return "done"
+        except (OSError, ValueError, KeyError):
+            pass
+    if (d / "resume.safetensors").is_file():
+        return "resume"
+    return "fresh"
+
+
+def plan_tasks(cells: list[Cell], out: Path, *, batch_runs: bool, jobs: int, command: str, num_envs: int,
+               record: str, checkpoint_every: int, personalize: str | None) -> tuple[list[Task], list[Cell]]:
+    """Tasks to run and the cells that are already done."""
+    done, resume, fresh = [], [], []
+    for c in cells:
+        {"done": done, "resume": resume, "fresh": fresh}[cell_state(c, out)].append(c)
+    threads = max(1, (os.cpu_count() or 1) // max(jobs, 1))
+    common = dict(out=str(out), threads=threads, command=command, num_envs=num_envs, record=record,
+                  checkpoint_every=checkpoint_every, personalize=personalize)
+    tasks = [Task(cells=(c,), resume=True, **common) for c in resume]  # type: ignore[arg-type]
+    if batch_runs:
+        groups: dict[tuple[Any, ...], list[Cell]] = {}
+        for c in fresh:
+            groups.setdefault(c.group_key(), []).append(c)
+        tasks += [Task(cells=tuple(g), resume=False, **common) for g in groups.values()]  # type: ignore[arg-type]
+    else:
+        tasks += [Task(cells=(c,), resume=False, **common) for c in fresh]  # type: ignore[arg-type]
+    return tasks, done
+
+
+def run_task(task: Task) -> list[dict[str, Any]]:
+    """Worker entry point: train the task's cells (R = len(cells)), write their results files."""
+    import torch
+
+    torch.set_num_threads(task.threads)
+    out = Path(task.out)
+    t0 = time.perf_counter()
+    try:
+        _train_cells(task, out)
+    except Exception as e:  # reported per cell; the pool goes on with other tasks
+        msg = f"{type(e).__name__}: {e}"
+        return [{"cell": asdict(c), "status": "failed", "error": msg, "trace": traceback.format_exc(limit=5),
+                 "wall_s": time.perf_counter() - t0} for c in task.cells]
+    return [{"cell": asdict(c), "status": "done", "wall_s": time.perf_counter() - t0} for c in task.cells]
+
+
+def _train_cells(task: Task, out: Path) -> None:
+    from pfdrl_cli.learn import LearnerConfig
+    from pfdrl_cli.record import open_log
+    from pfdrl_cli.sim import load_scenario
+    from pfdrl_cli.training import TrainSpec, train
+
+    first = task.cells[0]
+    dirs = tuple(c.run_dir(out) for c in task.cells)
+    if not task.resume:
+        for d in dirs:  # a cell killed before its first checkpoint: start it again
+            if d.exists():
+                shutil.rmtree(d)
+            d.mkdir(parents=True)
+    sc = load_scenario(first.scenario, num_users=first.users, heterogeneity=first.heterogeneity)
+    cfg = LearnerConfig.from_preset(first.preset, algo=first.algo, alpha=first.alpha, personalize=task.personalize)
+    spec = TrainSpec(scenario=sc, learner=cfg, episodes=first.episodes, seeds=tuple(c.seed for c in task.cells),
+                     run_dirs=dirs, num_envs=task.num_envs, record=task.record,
+                     checkpoint_every=task.checkpoint_every, command=task.command, preset=first.preset,
+                     resume=task.resume, extra_config={"compare_cell": asdict(first)})
+    t0 = time.perf_counter()
+    for _ in train(spec):
+        pass
+    wall = time.perf_counter() - t0
+    for c, d in zip(task.cells, dirs, strict=True):
+        log = open_log(d)
+        alpha = [m["alpha"] for m in log.train_metrics()] if c.algo == "apf-maddpg" else None
+        write_results(d, c, log.episodes(), wall / len(task.cells), {"alpha": alpha, "scenario": sc.to_dict()})
+
+
+@dataclass
+class Progress:
+    done: int
+    failed: int
+    running: int
+    total: int
+    rows: list[dict[str, Any]]
+
+
+def execute(tasks: list[Task], *, jobs: int, backend: str, address: str | None,
+            on_start: Callable[[int], None] | None = None) -> Iterator[Progress]:
+    """Run tasks; yields a Progress after each finished task."""
+    total = sum(len(t.cells) for t in tasks)
+    rows: list[dict[str, Any]] = []
+    if not tasks:
+        yield Progress(0, 0, 0, 0, rows)
+        return
+    if backend == "ray":
+        yield from _execute_ray(tasks, jobs, address, total)
+        return
+    if jobs == 1:
+        for t in tasks:
+            rows.extend(run_task(t))
+            yield _progress(rows, total, running=0)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(run_task, t) for t in tasks]
+        for fut in as_completed(futures):
+            rows.extend(fut.result())
+            yield _progress(rows, total, running=min(jobs, sum(not f.done() for f in futures)))
+
+
+def _progress(rows: list[dict[str, Any]], total: int, running: int) -> Progress:
+    failed = sum(r["status"] == "failed" for r in rows)
+    return Progress(len(rows) - failed, failed, running, total, rows)
+
+
+def _execute_ray(tasks: list[Task], jobs: int, address: str | None, total: int) -> Iterator[Progress]:
+    """Each task as a Ray task. Without --address pfdrl starts a private local Ray instance
+    (127.0.0.1 only, no dashboard) and shuts it down at the end. Run directories are written
+    by the workers at `--out`, so with --address that path must be on storage every node can reach.
+    """
+    try:
+        import ray
+    except ImportError:
+        from pfdrl_cli.errors import UsageError
+
+        raise UsageError("--backend ray needs the [ray] extra: pip install 'pfdrl[ray]'") from None
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=jobs, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False,
+                     configure_logging=False)
+            started = True
+    try:
+        remote = ray.remote(num_cpus=1)(run_task)
+        pending = [remote.remote(t) for t in tasks]
+        rows: list[dict[str, Any]] = []
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            rows.extend(ray.get(ready[0]))
+            yield _progress(rows, total, running=min(jobs, len(pending)))
+    finally:
+        if started:
+            ray.shutdown()

@@ -1,0 +1,214 @@
+"""Compare MADDPG, F-MADDPG and PF-MADDPG over seeds and scenarios: the paper's Table 1, Figs 2-4.
+
+Each cell (scenario x algorithm [x alpha] x seed) is an ordinary run directory under --out
+(<out>/<scenario>/<algo>/s<seed>), so every run can be replayed and evaluated; each also writes
+a compact results.json from which the report is rebuilt without the logs (--from DIR...).
+Re-running the same command skips finished runs and resumes interrupted ones. The report
+(report.md, report.json, curves.csv, PNG figures) goes to --out; exit code 1 if any run failed.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from pfdrl_cli.commands.common import check_range, parse_float_list, parse_int_list, print_json, stderr, stdout
+from pfdrl_cli.errors import RunFailure, UsageError
+
+ALGOS = ("maddpg", "f-maddpg", "pf-maddpg", "apf-maddpg")
+DEFAULT_EPISODES = 300
+
+
+def command(
+    users: str = typer.Option(None, "--users", help="Comma-separated user counts M [default: 30,45, the paper "
+                              "presets; with --scenario: its own]."),
+    algos: str = typer.Option("maddpg,f-maddpg,pf-maddpg", "--algos", help="Comma-separated algorithms."),
+    seeds: int = typer.Option(10, "--seeds", help="Seeds 0..K-1 per cell (the paper: 10)."),
+    seed_list: str = typer.Option(None, "--seed-list", help="Explicit comma-separated seeds (overrides --seeds)."),
+    episodes: int = typer.Option(DEFAULT_EPISODES, "--episodes", help="Training episodes per run (200 slots each)."),
+    preset: str = typer.Option("cpu", "--preset", help="Update cadence: cpu | paper | smoke."),
+    alphas: str = typer.Option(None, "--alphas", help="PF-MADDPG mixing weights to sweep, e.g. 0.3,0.5,0.7,0.9."),
+    heterogeneity: str = typer.Option(None, "--heterogeneity", help="Heterogeneity levels in [0, 1] to sweep."),
+    scenario: str = typer.Option(None, "--scenario", help="Scenario preset or .toml (default paper-30 / paper-45)."),
+    personalize: str = typer.Option(None, "--personalize", help="PF-MADDPG reading: target (Algorithm 1) | eval."),
+    out: Path = typer.Option(None, "--out", help="Output directory for runs and report [default: runs/compare-<UTC>]."),
+    jobs: int = typer.Option(None, "--jobs", help="Worker processes (or Ray tasks in flight) [default: CPU cores]."),
+    backend: str = typer.Option("local", "--backend", help="local (process pool) | ray."),
+    address: str = typer.Option(None, "--address", help="Ray cluster address (auto | HOST:PORT); run directories "
+                                "must then be on storage every node can reach."),
+    batch_runs: str = typer.Option("auto", "--batch-runs", help="auto: train a cell's seeds as one batched learner; "
+                                   "off: one run per task."),
+    envs: int = typer.Option(1, "--envs", help="Episodes simulated in parallel within each run."),
+    record: str = typer.Option("all", "--record", help="Slots to log per run: all | every:K | summary."),
+    checkpoint_every: int = typer.Option(50, "--checkpoint-every", help="Episodes between checkpoints."),
+    from_dirs: list[Path] = typer.Option(None, "--from", help="Build the report from existing runs/results "
+                                         "(directories or results.json files); no training. Repeatable."),
+    convergence: str = typer.Option("relative", "--convergence", help="T_conv: relative (90% of own rise) | "
+                                    "threshold (time to a common target)."),
+    figures: bool = typer.Option(True, "--figures/--no-figures", help="Draw PNG figures (needs [plot])."),
+    json_out: bool = typer.Option(False, "--json", help="Print report.json on stdout."),
+) -> None:
+    from pfdrl_cli.analysis.grid import expand_grid, find_results, read_results
+    from pfdrl_cli.analysis.report import build_report, write_figures, write_report
+
+    if convergence not in ("relative", "threshold"):
+        raise UsageError(f"--convergence: '{convergence}' is not relative or threshold")
+    if backend not in ("local", "ray"):
+        raise UsageError(f"--backend: '{backend}' is not local or ray")
+    if batch_runs not in ("auto", "off"):
+        raise UsageError(f"--batch-runs: '{batch_runs}' is not auto or off")
+    command_line = " ".join(["pfdrl", *sys.argv[1:]])
+    t0 = time.perf_counter()
+    failed: list[dict[str, Any]] = []
+    if from_dirs:
+        out_dir = out or (from_dirs[0] if from_dirs[0].is_dir() else from_dirs[0].parent)
+        files = find_results(list(from_dirs))
+        if not files:
+            raise UsageError(f"--from: no results.json under {', '.join(map(str, from_dirs))}")
+    else:
+        algo_list = [a.strip() for a in algos.split(",") if a.strip()]
+        for a in algo_list:
+            if a not in ALGOS:
+                raise UsageError(f"--algos: unknown algorithm '{a}' (allowed: {', '.join(ALGOS)})")
+        if not algo_list:
+            raise UsageError("--algos: empty list")
+        user_list = parse_int_list(users, "--users") if users else (None if scenario else [30, 45])
+        seed_values = parse_int_list(seed_list, "--seed-list", minimum=0) if seed_list else None
+        if seed_values is None:
+            check_range(seeds, "--seeds", 1)
+            seed_values = list(range(seeds))
+        check_range(episodes, "--episodes", 1)
+        check_range(envs, "--envs", 1)
+        check_range(checkpoint_every, "--checkpoint-every", 0)
+        if episodes % envs:
+            raise UsageError(f"--episodes ({episodes}) must be a multiple of --envs ({envs})")
+        jobs = jobs or os.cpu_count() or 1
+        check_range(jobs, "--jobs", 1)
+        alpha_list = parse_float_list(alphas, "--alphas", 0.0, 1.0) if alphas else None
+        het_list = parse_float_list(heterogeneity, "--heterogeneity", 0.0, 1.0) if heterogeneity else [None]
+        from pfdrl_cli.commands.train import PRESETS, _check_record
+
+        if preset not in PRESETS:
+            raise UsageError(f"--preset: unknown preset '{preset}' (allowed: {', '.join(PRESETS)})")
+        _check_record(record)
+        if personalize is not None and personalize not in ("target", "eval"):
+            raise UsageError(f"--personalize: '{personalize}' is not target or eval")
+        scenarios = _scenarios(scenario, user_list, het_list)
+        out_dir = out or Path("runs") / time.strftime("compare-%Y%m%dT%H%M%SZ", time.gmtime())
+        if out_dir.exists() and not out_dir.is_dir():
+            raise UsageError(f"--out {out_dir}: is a file, expected a directory")
+        cells = expand_grid(scenarios=scenarios, algos=algo_list, seeds=seed_values, alphas=alpha_list,
+                            episodes=episodes, preset=preset)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        failed = _run_grid(cells, out_dir, jobs=jobs, backend=backend, address=address,
+                           batch=batch_runs == "auto", command=command_line, envs=envs, record=record,
+                           checkpoint_every=checkpoint_every, personalize=personalize, quiet=json_out)
+        files = [c.run_dir(out_dir) / "results.json" for c in cells if (c.run_dir(out_dir) / "results.json").is_file()]
+        if not files:
+            raise RunFailure(f"every run failed; first error: {failed[0]['error'] if failed else 'unknown'}")
+    results = [read_results(f) for f in files]
+    report = build_report(results, convergence=convergence)
+    wall = time.perf_counter() - t0
+    write_report(report, results, out_dir, command=command_line, wall_s=wall)
+    figs = write_figures(report, out_dir) if figures else []
+    if figures and not from_dirs:
+        figs += _trajectory_figure(report, out_dir)
+    if json_out:
+        import json
+
+        print_json(json.loads((out_dir / "report.json").read_text()))
+    else:
+        _render(report, out_dir, figs, failed)
+    if failed:
+        raise RunFailure(f"{len(failed)} run(s) failed, e.g. {failed[0]['cell']['algo']} seed "
+                         f"{failed[0]['cell']['seed']}: {failed[0]['error']}")
+
+
+def _scenarios(scenario: str | None, users: list[int] | None,
+               hets: list[float | None]) -> list[tuple[str, str, int | None, float | None]]:
+    """(scenario, directory label, num_users override, heterogeneity override) per grid scenario."""
+    from pfdrl_cli.sim import load_scenario, preset_names
+
+    out = []
+    for u in users or [None]:  # type: ignore[list-item]
+        if scenario is None and f"paper-{u}" in preset_names():
+            name, override = f"paper-{u}", None
+        else:
+            name, override = scenario or "paper-30", u
+        for h in hets:
+            sc = load_scenario(name, num_users=override, heterogeneity=h)  # validated before any training
+            label = sc.name if override is None else f"{sc.name}-u{override}"
+            out.append((name, label + ("" if h is None else f"-h{h:g}"), override, h))
+    return out
+
+
+def _run_grid(cells: list[Any], out: Path, *, jobs: int, backend: str, address: str | None, batch: bool,
+              command: str, envs: int, record: str, checkpoint_every: int, personalize: str | None,
+              quiet: bool) -> list[dict[str, Any]]:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
+        TimeRemainingColumn
+
+    from pfdrl_cli.analysis.runner import execute, plan_tasks
+
+    tasks, done = plan_tasks(cells, out, batch_runs=batch, jobs=jobs, command=command, num_envs=envs,
+                             record=record, checkpoint_every=checkpoint_every, personalize=personalize)
+    failed: list[dict[str, Any]] = []
+    with Progress(TextColumn("[bold]runs"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[stats]}"),
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=stderr,
+                  disable=not stderr.is_terminal) as progress:
+        bar = progress.add_task("runs", total=len(cells), completed=len(done),
+                                stats=f"{len(done)} already done, {len(tasks)} tasks")
+        for p in execute(tasks, jobs=jobs, backend=backend, address=address):
+            failed = [r for r in p.rows if r["status"] == "failed"]
+            progress.update(bar, completed=len(done) + p.done + p.failed,
+                            stats=f"done {len(done) + p.done}  running {p.running}  failed {p.failed}")
+    return failed
+
+
+def _trajectory_figure(report: dict[str, Any], out: Path) -> list[Path]:
+    """One trajectory plot of a learned PF-MADDPG episode (the last recorded one of its first seed)."""
+    from pfdrl_cli.commands.replay import _export_png
+    from pfdrl_cli.record import open_log
+
+    for s in report["scenarios"].values():
+        pf = s.get("pf_label")
+        if not pf:
+            continue
+        seed = s["algorithms"][pf]["seeds"][0]
+        sc_label = next(k for k, v in report["scenarios"].items() if v is s)
+        run_dir = out / sc_label / pf / f"s{seed}"
+        if not (run_dir / "run.mcap").exists():
+            continue
+        log = open_log(run_dir)
+        rec = log.recorded_episodes()
+        if not rec:
+            continue
+        target = out / f"trajectory_{sc_label}_{pf}_s{seed}_ep{rec[-1]}.png"
+        _export_png(log, rec[-1], target)
+        return [target]
+    return []
+
+
+def _render(report: dict[str, Any], out: Path, figs: list[Path], failed: list[dict[str, Any]]) -> None:
+    from rich.table import Table
+
+    for sc_label, s in report["scenarios"].items():
+        t = Table(title=f"{sc_label}: average return (last 10% of episodes), 95% bootstrap CI over seeds")
+        for col in ("algorithm", "seeds", "average return", "T_conv", "6a Mbit/s", "gain vs maddpg", "P(impr.)"):
+            t.add_column(col)
+        for label, st in s["algorithms"].items():
+            fr, ce = st["final_return"], st["convergence_episode"]
+            pair = s["pairs"].get(f"{label} vs maddpg")
+            t.add_row(label, str(fr["n"]), f"{fr['mean']:.2f} [{fr['ci_low']:.2f}, {fr['ci_high']:.2f}]",
+                      f"{ce['mean']:.0f}" if ce.get("n") else "-", f"{st['avg_rate_bps']['mean'] / 1e6:.3f}",
+                      f"{100 * pair['return_gain']:+.1f}%" if pair else "", f"{pair['probability_of_improvement']:.2f}"
+                      if pair else "")
+        stdout.print(t)
+    stdout.print(f"report: {out / 'report.md'}  ({len(figs)} figures)")
+    for f in failed:
+        stderr.print(f"[red]failed[/]: {f['cell']['algo']} seed {f['cell']['seed']}: {f['error']}")
