@@ -150,8 +150,14 @@ def _scenarios(scenario: str | None, users: list[int] | None,
 def _run_grid(cells: list[Any], out: Path, *, jobs: int, backend: str, address: str | None, batch: bool,
               command: str, envs: int, record: str, checkpoint_every: int, personalize: str | None,
               quiet: bool) -> list[dict[str, Any]]:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, \
-        TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     from pfdrl_cli.analysis.runner import execute, plan_tasks
 

@@ -1,0 +1,30 @@
+"""Learners (torch): stacked MADDPG / F-MADDPG / PF-MADDPG / APF-MADDPG. See docs/learners.md.
+
+The config names import eagerly and need no torch; the torch-backed names (`StackedMaddpg`,
+`greedy_policy`, ...) load on first access, so `--help` and config validation stay fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+from pfdrl_cli.learn.config import ALGOS, PRESETS, LearnerConfig
+
+if TYPE_CHECKING:
+    from pfdrl_cli.learn.buffer import Batch, ReplayBuffer
+    from pfdrl_cli.learn.maddpg import StackedMaddpg, greedy_policy
+    from pfdrl_cli.learn.rng import generator_from_tensor, generator_to_tensor
+
+_LAZY = {
+    "Batch": "buffer", "ReplayBuffer": "buffer", "StackedMaddpg": "maddpg", "greedy_policy": "maddpg",
+    "generator_from_tensor": "rng", "generator_to_tensor": "rng",
+}
+
+__all__ = ["ALGOS", "PRESETS", "LearnerConfig", *_LAZY]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"pfdrl_cli.learn.{_LAZY[name]}"), name)
+    raise AttributeError(f"module 'pfdrl_cli.learn' has no attribute {name!r}")
