@@ -1,0 +1,111 @@
+"""`pfdrl compare`: a tiny grid end to end (local and Ray), skip/resume, --from, real figures."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pfdrl_cli.analysis.grid import Cell, read_results, write_results
+from pfdrl_cli.cli import main
+
+TINY = ["compare", "--scenario", "smoke", "--preset", "smoke", "--seeds", "2", "--episodes", "4",
+        "--checkpoint-every", "2", "--algos", "maddpg,f-maddpg,pf-maddpg"]
+
+
+def _is_png(p: Path) -> bool:
+    import matplotlib.image as mpimg
+
+    if p.read_bytes()[:8] != b"\x89PNG\r\n\x1a\n":
+        return False
+    img = mpimg.imread(p)
+    return img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100 and float(img.std()) > 0.01
+
+
+def test_tiny_compare_end_to_end_then_skip_then_from(tmp_path: Path, capsys):
+    out = tmp_path / "cmp"
+    assert main([*TINY, "--jobs", "2", "--out", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    sc = report["scenarios"]["smoke"]
+    assert set(sc["algorithms"]) == {"maddpg", "f-maddpg", "pf-maddpg"}
+    assert sc["algorithms"]["maddpg"]["seeds"] == [0, 1]
+    assert set(sc["table1"]) == {"maddpg", "f-maddpg"}
+    for name in ("report.md", "report.json", "curves.csv"):
+        assert (out / name).is_file()
+    pngs = sorted(out.glob("*.png"))
+    assert {p.name.split("_")[0] for p in pngs} >= {"fig2", "fig3", "trajectory"}
+    assert all(_is_png(p) for p in pngs)
+    # every cell is an ordinary run directory with a log, checkpoints and a compact result file
+    for algo in ("maddpg", "f-maddpg", "pf-maddpg"):
+        for s in (0, 1):
+            d = out / "smoke" / algo / f"s{s}"
+            assert {"run.mcap", "results.json", "summary.json"} <= {p.name for p in d.iterdir()}
+            assert len(read_results(d / "results.json").curve) == 4
+    mtimes = {p: p.stat().st_mtime_ns for p in out.rglob("run.mcap")}
+    # the same command again skips every finished run
+    assert main([*TINY, "--jobs", "2", "--out", str(out), "--json"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("run.mcap")} == mtimes
+    assert again["scenarios"]["smoke"]["table1"] == sc["table1"]
+    # the report rebuilds from the result files alone (logs deleted)
+    for p in out.rglob("run*.mcap"):
+        p.unlink()
+    rebuilt = tmp_path / "rebuilt"
+    assert main(["compare", "--from", str(out), "--out", str(rebuilt), "--json"]) == 0
+    from_files = json.loads(capsys.readouterr().out)
+    assert from_files["scenarios"]["smoke"]["table1"] == sc["table1"]
+    assert (rebuilt / "report.md").is_file()
+
+
+def test_batched_seeds_equal_runs_alone(tmp_path: Path, capsys):
+    base = ["compare", "--scenario", "smoke", "--preset", "smoke", "--seeds", "2", "--episodes", "4",
+            "--algos", "pf-maddpg", "--checkpoint-every", "0", "--jobs", "1", "--no-figures", "--json"]
+    assert main([*base, "--batch-runs", "auto", "--out", str(tmp_path / "batched")]) == 0
+    assert main([*base, "--batch-runs", "off", "--out", str(tmp_path / "alone")]) == 0
+    capsys.readouterr()
+    for s in (0, 1):
+        a = read_results(tmp_path / "batched" / "smoke" / "pf-maddpg" / f"s{s}" / "results.json")
+        b = read_results(tmp_path / "alone" / "smoke" / "pf-maddpg" / f"s{s}" / "results.json")
+        np.testing.assert_array_equal(a.returns, b.returns)  # bit-exact on CPU (docs/performance.md)
+
+
+def _synthetic(tmp_path: Path, algo: str, seed: int, level: float, t_conv: int) -> None:
+    cell = Cell("paper-30", "paper-30", None, None, algo, None, seed, 200, "cpu")
+    d = cell.run_dir(tmp_path)
+    d.mkdir(parents=True)
+    curve = np.where(np.arange(200) < t_conv, 0.5 * level, level)
+    eps = [{"episode": t, "return": [curve[t]] * 4, "avg_rate_bps": 1e7, "energy_j": [1.0] * 4,
+            "violations": [0] * 4} for t in range(200)]
+    write_results(d, cell, eps, 1.0, {})
+
+
+def test_report_from_result_files_gives_known_gains(tmp_path: Path, capsys):
+    for s in range(4):
+        _synthetic(tmp_path, "maddpg", s, 100.0, 150)
+        _synthetic(tmp_path, "pf-maddpg", s, 114.5, 70)
+    assert main(["compare", "--from", str(tmp_path), "--json", "--no-figures"]) == 0
+    t1 = json.loads(capsys.readouterr().out)["scenarios"]["paper-30"]["table1"]["maddpg"]
+    assert t1["return_gain"] == pytest.approx(0.145)
+    assert t1["convergence_gain"] == pytest.approx(150 / 70 - 1)
+    assert t1["probability_of_improvement"] == 1.0
+
+
+def test_bad_compare_values_exit_2(tmp_path: Path, capsys):
+    for args, needle in ((["--users", "30,x"], "'x' is not an integer"), (["--alphas", "0.5,1.5"], "--alphas"),
+                         (["--algos", "maddpg,dqn"], "unknown algorithm 'dqn'"), (["--backend", "spark"], "--backend"),
+                         (["--from", str(tmp_path / "none")], "no such file")):
+        assert main(["compare", *args, "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_tiny_compare_on_a_local_ray_instance(tmp_path: Path, capsys):
+    pytest.importorskip("ray")
+    out = tmp_path / "ray"
+    assert main([*TINY, "--backend", "ray", "--jobs", "2", "--out", str(out), "--json", "--no-figures"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert set(report["scenarios"]["smoke"]["algorithms"]) == {"maddpg", "f-maddpg", "pf-maddpg"}
+    assert len(list(out.rglob("results.json"))) == 6
