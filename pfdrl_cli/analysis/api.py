@@ -1,0 +1,92 @@
+"""Open a run or log and get numpy arrays, without knowing MCAP (docs/analysis.md).
+
+    from pfdrl_cli.analysis import load_run
+    run = load_run("runs/paper-45-pf-maddpg-s0-...")
+    run.curve                      # [K] mean per-UAV return per episode
+    run.summaries["return"]        # [K, N]
+    run.slots("uav_xy")            # [K_recorded, T, N, 2] metres
+    run.train["critic_loss"]       # [K, N]
+    run.checkpoint()               # latest checkpoint as {name: np.ndarray}
+
+Shapes: K episodes (in episode order), T slots, N UAVs, M users. Only episodes whose every slot
+was recorded appear in `slots` (`run.recorded_episodes` lists them).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pfdrl_cli.errors import UsageError
+from pfdrl_cli.sim import Scenario
+
+SLOT_FIELDS = ("uav_xy", "user_xy", "action", "reward", "rate_bps", "served", "energy_flight_j",
+               "energy_compute_j", "violations")
+SUMMARY_FIELDS = ("return", "avg_rate_bps", "energy_j", "violations", "env_seed", "wall_s")
+TRAIN_FIELDS = ("critic_loss", "actor_loss", "noise_std", "alpha", "comm_bytes")
+
+
+@dataclass
+class Run:
+    path: Path
+    scenario: Scenario
+    metadata: dict[str, Any]
+    episodes: np.ndarray  # [K] episode numbers
+    summaries: dict[str, np.ndarray]  # field -> [K, ...]
+    train: dict[str, np.ndarray]  # field -> [K_train, ...]; train["episode"] gives their episodes
+    recorded_episodes: list[int]
+    truncated: bool
+    _log: Any = field(repr=False, default=None)
+
+    @property
+    def curve(self) -> np.ndarray:
+        """[K] mean per-UAV episode return (the learning curve of Fig. 2)."""
+        return self.summaries["return"].mean(axis=1)
+
+    def slots(self, name: str, episodes: list[int] | None = None) -> np.ndarray:
+        """One slot field stacked over episodes: [K_recorded, T, ...] (positions in metres)."""
+        if name not in SLOT_FIELDS:
+            raise UsageError(f"unknown slot field '{name}' (fields: {', '.join(SLOT_FIELDS)})")
+        eps = self.recorded_episodes if episodes is None else episodes
+        if not eps:
+            raise UsageError(f"{self.path}: no episode has recorded slots (recorded with --record summary?)")
+        return np.stack([self._log.steps(k)[name] for k in eps])
+
+    def episode_slots(self, episode: int) -> dict[str, np.ndarray]:
+        """Every slot field of one episode, each [T, ...]."""
+        return {k: v for k, v in self._log.steps(episode).items() if k in SLOT_FIELDS}
+
+    @property
+    def checkpoints(self) -> list[str]:
+        return list(self._log.checkpoint_names())
+
+    def checkpoint(self, name: str | None = None) -> dict[str, np.ndarray]:
+        """A checkpoint's tensors as numpy arrays (latest by default), loaded via safetensors only."""
+        from pfdrl_cli.evaluation import latest_checkpoint
+
+        names = self.checkpoints
+        if not names:
+            raise UsageError(f"{self.path}: holds no checkpoint")
+        pick = name or latest_checkpoint(names) or names[-1]
+        if pick not in names:
+            raise UsageError(f"{self.path}: no checkpoint '{pick}' (available: {', '.join(names)})")
+        arrays, _ = self._log.load_checkpoint(pick)
+        return arrays
+
+
+def load_run(path: str | Path) -> Run:
+    """A run directory (all its log segments) or one .mcap file, as numpy arrays."""
+    from pfdrl_cli.record import open_log
+
+    log = open_log(path)
+    eps = log.episodes()
+    summaries = {k: np.asarray([e[k] for e in eps]) for k in SUMMARY_FIELDS} if eps else \
+        {k: np.zeros((0,)) for k in SUMMARY_FIELDS}
+    tm = log.train_metrics()
+    train = {k: np.asarray([m[k] for m in tm]) for k in (*TRAIN_FIELDS, "episode")} if tm else {}
+    return Run(path=Path(path), scenario=log.scenario, metadata=log.metadata,
+               episodes=np.asarray([e["episode"] for e in eps], dtype=np.int64), summaries=summaries, train=train,
+               recorded_episodes=log.recorded_episodes(), truncated=log.truncated, _log=log)

@@ -1,0 +1,38 @@
+"""Export a run or log as tidy tables: slots (one row per slot per UAV), episodes (per UAV), train.
+
+CSV by default; --format parquet needs the [parquet] extra (pyarrow).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from pfdrl_cli.commands.common import print_json, stdout
+from pfdrl_cli.errors import UsageError
+
+NO_ARGS_IS_HELP = True
+
+
+def command(
+    log: Path = typer.Argument(..., help="A run directory or .mcap file.", metavar="LOG|RUN"),
+    fmt: str = typer.Option("csv", "--format", help="csv | parquet."),
+    out: Path = typer.Option(None, "--out", help="Output directory [default: <run>/export]."),
+    json_out: bool = typer.Option(False, "--json", help="Print the written files as JSON."),
+) -> None:
+    from pfdrl_cli.analysis import load_run
+    from pfdrl_cli.analysis.export import export
+
+    if fmt not in ("csv", "parquet"):
+        raise UsageError(f"--format must be csv or parquet (got {fmt!r})")
+    if not log.exists():
+        raise UsageError(f"{log}: no such file or directory")
+    run = load_run(log)
+    target = out or ((log if log.is_dir() else log.parent) / "export")
+    paths = export(run, target, fmt)
+    if json_out:
+        print_json({"files": [str(p) for p in paths]})
+    else:
+        for p in paths:
+            stdout.print(f"wrote {p}")
