@@ -21,7 +21,17 @@ _LAZY = {
     "generator_from_tensor": "rng", "generator_to_tensor": "rng",
 }
 
-__all__ = ["ALGOS", "PRESETS", "LearnerConfig", *_LAZY]
+__all__ = [
+    "ALGOS",
+    "PRESETS",
+    "Batch",
+    "LearnerConfig",
+    "ReplayBuffer",
+    "StackedMaddpg",
+    "generator_from_tensor",
+    "generator_to_tensor",
+    "greedy_policy",
+]
 
 
 def __getattr__(name: str) -> Any:

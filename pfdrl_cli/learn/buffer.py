@@ -1,0 +1,137 @@
+"""Replay buffer of R runs: preallocated float32 rings holding the global state once.
+
+Layout (R runs, capacity C, state_dim S, N agents):
+    state [R, C, S], action [R, C, N, 2], reward [R, C, N], next_state [R, C, S], terminated [R, C].
+Observations are never stored: o_n = s[obs_index[n]] is gathered at sample time. All runs
+advance together (each `add` writes E transitions to every run), so `ptr`/`size` are shared.
+
+Sampling is counter-based: index (r, b) of draw k is a splitmix64 hash of (run key r, k * B + b),
+so it needs no generator object, has no Python loop over runs, gives run r the same indices
+whether it is trained alone or stacked with others, and its whole state is (keys, counter).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+_M64 = (1 << 64) - 1
+
+
+def _i64(c: int) -> int:
+    """An unsigned 64-bit constant as the signed int64 with the same bits."""
+    return c - (1 << 64) if c >= 1 << 63 else c
+
+
+_GOLDEN, _MIX1, _MIX2 = _i64(0x9E3779B97F4A7C15), _i64(0xBF58476D1CE4E5B9), _i64(0x94D049BB133111EB)
+
+
+def _shr(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Logical right shift of int64 bits."""
+    return (x >> k) & ((1 << (64 - k)) - 1)
+
+
+def splitmix64(x: torch.Tensor) -> torch.Tensor:
+    """The splitmix64 finaliser on int64 tensors (two's-complement wrap-around arithmetic)."""
+    z = x + _GOLDEN
+    z = (z ^ _shr(z, 30)) * _MIX1
+    z = (z ^ _shr(z, 27)) * _MIX2
+    return z ^ _shr(z, 31)
+
+
+def splitmix64_ref(x: int) -> int:
+    """Pure-Python splitmix64 (unsigned), the reference for tests."""
+    z = (x + 0x9E3779B97F4A7C15) & _M64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+    return z ^ (z >> 31)
+
+
+def run_keys(seeds: torch.Tensor) -> torch.Tensor:
+    """Per-run sampling keys [R] int64 from the run seeds [R]."""
+    return splitmix64(splitmix64(seeds.to(torch.int64)) ^ 0x5EED)
+
+
+@dataclass
+class Batch:
+    state: torch.Tensor  # [R, B, S]
+    action: torch.Tensor  # [R, B, N, 2]
+    reward: torch.Tensor  # [R, B, N]
+    next_state: torch.Tensor  # [R, B, S]
+    terminated: torch.Tensor  # [R, B] float32 in {0, 1}
+
+
+class ReplayBuffer:
+    FIELDS = ("state", "action", "reward", "next_state", "terminated")
+
+    def __init__(self, runs: int, capacity: int, state_dim: int, num_agents: int,
+                 device: str | torch.device = "cpu") -> None:
+        R, C, S, N = runs, capacity, state_dim, num_agents
+        self.runs, self.capacity, self.state_dim, self.num_agents = R, C, S, N
+        self.device = torch.device(device)
+        self.shapes = {"state": (S,), "action": (N, 2), "reward": (N,), "next_state": (S,), "terminated": ()}
+        self.data = {k: torch.zeros((R, C) + shp, dtype=torch.float32, device=self.device)
+                     for k, shp in self.shapes.items()}
+        self.ptr = 0  # next write position
+        self.size = 0  # filled positions
+        self._out: dict[str, torch.Tensor] = {}
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, state: np.ndarray | torch.Tensor, action: np.ndarray | torch.Tensor,
+            reward: np.ndarray | torch.Tensor, next_state: np.ndarray | torch.Tensor,
+            terminated: np.ndarray | torch.Tensor) -> None:
+        """Store E transitions per run: state [R, E, S], action [R, E, N, 2], reward [R, E, N],
+        next_state [R, E, S], terminated [R, E] (bool or float)."""
+        values = dict(zip(self.FIELDS, (state, action, reward, next_state, terminated), strict=True))
+        E = int(np.shape(terminated)[1]) if np.ndim(terminated) == 2 else -1
+        if E < 1 or E > self.capacity:
+            raise ValueError(f"terminated must have shape [R={self.runs}, E] with 1 <= E <= capacity, "
+                             f"got {tuple(np.shape(terminated))}")
+        pos = (self.ptr + torch.arange(E, device=self.device)) % self.capacity
+        for k, v in values.items():
+            want = (self.runs, E) + self.shapes[k]
+            if tuple(np.shape(v)) != want:
+                raise ValueError(f"{k} must have shape {list(want)}, got {list(np.shape(v))}")
+            t = v if isinstance(v, torch.Tensor) else torch.from_numpy(np.array(v, dtype=np.float32))
+            self.data[k].index_copy_(1, pos, t.to(device=self.device, dtype=torch.float32))
+        self.ptr = (self.ptr + E) % self.capacity
+        self.size = min(self.size + E, self.capacity)
+
+    def sample_indices(self, keys: torch.Tensor, counter: int, batch_size: int) -> torch.Tensor:
+        """[R, B] int64 positions in [0, size) for draw number `counter` (see module doc)."""
+        if self.size == 0:
+            raise ValueError("cannot sample from an empty replay buffer")
+        j = counter * batch_size + torch.arange(batch_size, dtype=torch.int64, device=self.device)
+        z = splitmix64(splitmix64(j)[None, :] ^ keys.to(self.device)[:, None])
+        return (z & 0x7FFFFFFFFFFFFFFF) % self.size
+
+    def sample(self, idx: torch.Tensor) -> Batch:
+        """Gather positions idx [R, B] of every run into reused batch tensors."""
+        R, B = idx.shape
+        flat = (idx + torch.arange(R, device=self.device)[:, None] * self.capacity).reshape(-1)
+        out = {}
+        for k, buf in self.data.items():
+            shp = self.shapes[k]
+            o = self._out.get(k)
+            if o is None or o.shape[0] != R * B:
+                o = self._out[k] = torch.empty((R * B,) + shp, dtype=torch.float32, device=self.device)
+            torch.index_select(buf.view((R * self.capacity,) + shp), 0, flat, out=o)
+            out[k] = o.view((R, B) + shp)
+        return Batch(**out)
+
+    def state_dict(self, prefix: str = "buffer.") -> dict[str, torch.Tensor]:
+        d = {prefix + k: v[:, : self.size].clone() for k, v in self.data.items()}
+        d[prefix + "ptr"] = torch.tensor(self.ptr, dtype=torch.int64)
+        d[prefix + "size"] = torch.tensor(self.size, dtype=torch.int64)
+        return d
+
+    def load_state_dict(self, d: dict[str, torch.Tensor], prefix: str = "buffer.") -> None:
+        size = int(d[prefix + "size"])
+        for k, v in self.data.items():
+            v.zero_()
+            v[:, :size] = d[prefix + k].to(self.device)
+        self.ptr, self.size = int(d[prefix + "ptr"]), size

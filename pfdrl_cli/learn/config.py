@@ -1,0 +1,138 @@
+"""LearnerConfig: every hyperparameter of the stacked MADDPG family, frozen and validated.
+
+Defaults and their sources are listed in docs/learners.md (the paper gives none). Validation
+happens in `__post_init__`, so an invalid config cannot exist; each failure is one
+`UsageError` line naming the field. No torch import here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from pfdrl_cli.errors import UsageError
+
+ALGOS = ("maddpg", "f-maddpg", "pf-maddpg", "apf-maddpg")
+RHOS = ("uniform", "buffer")
+PERSONALIZE = ("target", "eval")
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    algo: str = "pf-maddpg"
+    lr_actor: float = 1e-4  # Adam step for theta_n (eq 11)
+    lr_critic: float = 1e-3  # omega in eq 10
+    gamma: float = 0.95  # eq 8
+    tau: float = 0.01  # eqs 12-13
+    batch_size: int = 256  # k in eqs 8-11
+    buffer_size: int = 100_000  # transitions per run
+    hidden: tuple[int, ...] = (64, 64)
+    grad_clip: float = 0.5  # per-agent gradient-norm clip (0 disables)
+    noise_std_start: float = 0.3  # Gaussian exploration noise, linear decay per episode
+    noise_std_end: float = 0.05
+    noise_decay_episodes: int = 300
+    warmup_steps: int = 1000  # env steps of uniform random actions before learning
+    update_every: int = 8  # env steps between update rounds
+    updates_per_step: int = 4  # gradient steps per update round
+    aggregate_every: int = 1  # update rounds between federated aggregations (Algorithm 1: 1)
+    alpha: float = 0.7  # eqs 17-18, the paper's best L:G = 7:3
+    rho: str = "uniform"  # eqs 14-15 weights
+    personalize: str = "target"  # where theta*_n goes: target soft update or eval nets
+    apf_lr: float = 0.01  # eta of the adaptive alpha (apf-maddpg)
+    alpha_init: float = 0.5  # alpha_n at start (apf-maddpg)
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.hidden, list):
+            object.__setattr__(self, "hidden", tuple(self.hidden))
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise one `UsageError` line naming the first bad field."""
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            kind = _KINDS[f.name]
+            if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
+                _bad(f.name, value, "an integer")
+            if kind is float and (isinstance(value, bool) or not isinstance(value, (int, float))):
+                _bad(f.name, value, "a number")
+            if kind is float and not math.isfinite(value):
+                _bad(f.name, value, "finite")
+            if kind is str and not isinstance(value, str):
+                _bad(f.name, value, "a string")
+        _choice("algo", self.algo, ALGOS)
+        _choice("rho", self.rho, RHOS)
+        _choice("personalize", self.personalize, PERSONALIZE)
+        for name in ("lr_actor", "lr_critic", "tau", "batch_size", "buffer_size", "update_every",
+                     "updates_per_step", "aggregate_every", "noise_decay_episodes"):
+            if getattr(self, name) <= 0:
+                _bad(name, getattr(self, name), "> 0")
+        for name in ("grad_clip", "noise_std_start", "noise_std_end", "warmup_steps", "apf_lr"):
+            if getattr(self, name) < 0:
+                _bad(name, getattr(self, name), ">= 0")
+        for name in ("gamma", "tau", "alpha", "alpha_init"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                _bad(name, getattr(self, name), "in [0, 1]")
+        if (not isinstance(self.hidden, tuple) or not self.hidden
+                or any(isinstance(h, bool) or not isinstance(h, int) or h <= 0 for h in self.hidden)):
+            _bad("hidden", self.hidden, "a non-empty list of positive integers")
+        if self.batch_size > self.buffer_size:
+            _bad("batch_size", self.batch_size, f"<= buffer_size ({self.buffer_size})")
+        if not (self.device == "cpu" or self.device.startswith("cuda") or self.device == "mps"):
+            _bad("device", self.device, "cpu, cuda[:K] or mps")
+
+    @property
+    def federated(self) -> bool:
+        return self.algo != "maddpg"
+
+    def noise_std(self, episode: int) -> float:
+        """Exploration std for a 0-based training episode: linear decay, then constant."""
+        frac = min(max(episode, 0) / self.noise_decay_episodes, 1.0)
+        return self.noise_std_start + (self.noise_std_end - self.noise_std_start) * frac
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> LearnerConfig:
+        unknown = sorted(set(d) - set(_KINDS))
+        if unknown:
+            raise UsageError(f"unknown learner option {unknown[0]!r} (known: {', '.join(_KINDS)})")
+        return cls(**d)
+
+    @classmethod
+    def from_preset(cls, preset: str = "cpu", **overrides: Any) -> LearnerConfig:
+        """A preset's values with `overrides` on top (None values are ignored)."""
+        if preset not in PRESETS:
+            raise UsageError(f"unknown learner preset {preset!r} (known: {', '.join(PRESETS)})")
+        merged = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+        return cls.from_dict(merged)
+
+
+_KINDS: dict[str, type] = {f.name: {"int": int, "float": float, "str": str}.get(str(f.type), tuple)
+                           for f in dataclasses.fields(LearnerConfig)}
+
+
+def _bad(name: str, value: Any, want: str) -> None:
+    raise UsageError(f"learner option {name} must be {want}, got {value!r}")
+
+
+def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        _bad(name, value, "one of " + ", ".join(allowed))
+
+
+# Presets are override dicts on top of the dataclass defaults (docs/learners.md has their cost).
+PRESETS: dict[str, dict[str, Any]] = {
+    # Algorithm 1's cadence: after every slot one gradient step, one aggregation, batch 256.
+    "paper": {"update_every": 1, "updates_per_step": 1, "aggregate_every": 1, "batch_size": 256},
+    # The default: the same number of gradient steps per slot / 2, in rounds that amortise overhead.
+    "cpu": {},
+    # CI: tiny buffer and batch, short warmup and decay.
+    "smoke": {"buffer_size": 5_000, "batch_size": 32, "warmup_steps": 100, "update_every": 2,
+              "updates_per_step": 1, "noise_decay_episodes": 40, "noise_std_start": 0.5},
+}

@@ -1,0 +1,428 @@
+"""StackedMaddpg: MADDPG, F-MADDPG, PF-MADDPG and APF-MADDPG for R runs x N agents at once.
+
+Shapes (R runs trained as one batched learner, N agents, G = R * N stacked networks):
+    act:      obs [R, E, N, obs_dim] -> action [R, E, N, 2]
+    observe:  state [R, E, S], action [R, E, N, 2], reward [R, E, N], next_state [R, E, S],
+              terminated [R, E]
+    params:   theta (actors) [G, P_actor], mu (critics) [G, P_critic]; row g = r * N + n.
+Federated aggregation never crosses runs: rows are reshaped to [R, N, P] and averaged over N.
+
+One gradient step (`_gradient_step`) reads top to bottom: sample -> eq 9 targets -> eq 10
+critic loss and eq 11 actor loss from the same pre-update parameters -> one backward pass ->
+per-agent clip -> Adam. The algorithm changes only `_targets_and_aggregation` (eqs 12-18).
+Equations refer to the paper (docs/learners.md maps each to its line here).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from pfdrl_cli.errors import DataError
+from pfdrl_cli.learn import nets
+from pfdrl_cli.learn.buffer import Batch, ReplayBuffer, run_keys
+from pfdrl_cli.learn.config import LearnerConfig
+
+Tensor = torch.Tensor
+
+
+class StackedMaddpg:
+    """R independent runs of one algorithm, each with N agents, trained as one learner."""
+
+    def __init__(self, config: LearnerConfig, obs_index: np.ndarray, state_dim: int,
+                 seeds: Sequence[int] = (0,)) -> None:
+        self.config = cfg = config
+        obs_index = np.asarray(obs_index)
+        if obs_index.ndim != 2 or obs_index.min() < 0 or obs_index.max() >= state_dim:
+            raise ValueError(f"obs_index must be [N, obs_dim] indices into a state of size {state_dim}")
+        self.seeds = [int(s) for s in seeds]
+        if not self.seeds:
+            raise ValueError("at least one run seed is needed")
+        self.R, (self.N, self.obs_dim) = len(self.seeds), obs_index.shape
+        self.G, self.state_dim = self.R * self.N, int(state_dim)
+        self.device = dev = torch.device(cfg.device)
+        self.obs_index = torch.as_tensor(obs_index, dtype=torch.int64, device=dev)
+        self.actor_layout = nets.Layout((self.obs_dim, *cfg.hidden, 2), self.G)
+        self.critic_layout = nets.Layout((self.state_dim + 2 * self.N, *cfg.hidden, 1), self.G)
+        # Each run draws its actors then its critics from a generator seeded by its seed only,
+        # so run r's init is the same alone or stacked.
+        gens = [torch.Generator().manual_seed(seed) for seed in self.seeds]
+        theta = nets.init_flat(self.actor_layout, self.R, gens).to(dev)
+        mu = nets.init_flat(self.critic_layout, self.R, gens).to(dev)
+        self.theta = nets.Stack(self.actor_layout, theta)  # actor evaluation nets theta_n
+        self.mu = nets.Stack(self.critic_layout, mu, split_first=self.state_dim)  # critic evaluation nets mu_n
+        self.theta_target = theta.clone()  # theta'_n
+        self.mu_target = mu.clone()  # mu'_n
+        # fused Adam: measured fastest on 2 CPU threads (116 us vs 316 us foreach, 327 us for-loop)
+        self.optimizer = torch.optim.Adam(
+            [{"params": [theta], "lr": cfg.lr_actor}, {"params": [mu], "lr": cfg.lr_critic}], fused=True)
+        a0 = cfg.alpha_init if cfg.algo == "apf-maddpg" else cfg.alpha
+        self.alpha = torch.full((self.R, self.N), a0, dtype=torch.float32, device=dev)
+        self.buffer = ReplayBuffer(self.R, cfg.buffer_size, self.state_dim, self.N, dev)
+        self.keys = run_keys(torch.tensor(self.seeds, dtype=torch.int64)).to(dev)
+        self.counters = {"updates": 0, "rounds": 0, "aggregations": 0, "samples": 0, "comm_bytes": 0}
+        eye = torch.eye(self.N, dtype=torch.bool, device=dev)
+        self._own = eye.view(1, self.N, 1, self.N, 1)  # [1, n, 1, j, 1]: j == n
+
+    # ---------------------------------------------------------------- acting and storing
+    def act(self, obs: np.ndarray, noise_std: float = 0.0,
+            generator: np.random.Generator | Sequence[np.random.Generator] | None = None,
+            *, uniform: bool = False) -> np.ndarray:
+        """Actions [R, E, N, 2] float32 in [-1, 1] for obs [R, E, N, obs_dim].
+
+        pi_n(o_n) plus N(0, noise_std^2) noise drawn from `generator` (one Generator for all
+        runs, or a sequence of R, one per run), clipped to [-1, 1]; deterministic when
+        noise_std == 0. `uniform=True` returns U(-1, 1) actions instead (warmup).
+        """
+        R, N = self.R, self.N
+        obs = np.asarray(obs)
+        if obs.ndim != 4 or obs.shape[0] != R or obs.shape[2:] != (N, self.obs_dim):
+            raise ValueError(f"obs must have shape [R={R}, E, N={N}, obs_dim={self.obs_dim}], got {list(obs.shape)}")
+        E = obs.shape[1]
+        if uniform or noise_std > 0:
+            if generator is None:
+                raise ValueError("a generator is needed for exploration noise or uniform actions")
+            draw = (lambda g, shape: g.uniform(-1.0, 1.0, shape)) if uniform else \
+                (lambda g, shape: g.normal(0.0, noise_std, shape))
+            if isinstance(generator, np.random.Generator):
+                extra = draw(generator, (R, E, N, 2))
+            else:
+                extra = np.stack([draw(g, (E, N, 2)) for g in generator])
+            if uniform:
+                return extra.astype(np.float32)
+        o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        with torch.no_grad():
+            x = o.transpose(1, 2).reshape(self.G, E, self.obs_dim)
+            a = torch.tanh(nets.forward(nets.views(self.theta.flat, self.actor_layout), x))
+            act = a.view(R, N, E, 2).transpose(1, 2).cpu().numpy()
+        if noise_std > 0:
+            act = act + extra
+        return np.clip(act, -1.0, 1.0).astype(np.float32)
+
+    def warming_up(self, env_steps: int) -> bool:
+        """True while actions should be uniform random (before `warmup_steps` env steps)."""
+        return env_steps < self.config.warmup_steps
+
+    def observe(self, state: np.ndarray, action: np.ndarray, reward: np.ndarray,
+                next_state: np.ndarray, terminated: np.ndarray) -> None:
+        """Store E transitions per run (shapes in the module doc); `terminated` is 0 on time limits."""
+        self.buffer.add(state, action, reward, next_state, terminated)
+
+    def rho(self) -> Tensor:
+        """Aggregation weights rho_n [R, N] (eqs 14-15), summing to 1 per run.
+
+        "buffer" weights agents by their stored samples; the shared buffer gives every agent
+        the same count, so in this setting it equals "uniform".
+        """
+        counts = torch.full((self.R, self.N), float(max(len(self.buffer), 1)), device=self.device)
+        if self.config.rho == "uniform":
+            counts = torch.ones_like(counts)
+        return counts / counts.sum(1, keepdim=True)
+
+    # ---------------------------------------------------------------- one gradient step
+    def _expand(self, t: Tensor) -> Tensor:
+        """[R, ...] -> [G, ...]: the same tensor for each of a run's N agents."""
+        return t.unsqueeze(1).expand(self.R, self.N, *t.shape[1:]).reshape(self.G, *t.shape[1:])
+
+    def _per_agent(self, t: Tensor) -> Tensor:
+        """[R, B, N, ...] -> [G, B, ...]."""
+        return t.transpose(1, 2).reshape(self.G, t.shape[1], *t.shape[3:])
+
+    def _obs(self, state: Tensor) -> Tensor:
+        """o_n = s[obs_index[n]]: [R, B, S] -> [G, B, obs_dim] (a transposed view, fine for bmm).
+
+        Gathering rows of s^T [R, S, B] copies whole rows; gathering columns of s is ~4x slower.
+        """
+        R, B = state.shape[:2]
+        rows = state.transpose(1, 2).contiguous().index_select(1, self.obs_index.reshape(-1))
+        return rows.view(self.G, self.obs_dim, B).transpose(1, 2)
+
+    def _split(self, mu: nets.Layers | nets.Stack) -> tuple[nets.Layers, Tensor, Tensor]:
+        """(layers, w_0[:S], w_0[S:]) of critic parameters given as layers or a Stack."""
+        if isinstance(mu, nets.Stack) and mu.split is not None:
+            return mu.layers, mu.split[0], mu.split[1]
+        layers = mu.layers if isinstance(mu, nets.Stack) else mu
+        return layers, layers[0][0][:, : self.state_dim], layers[0][0][:, self.state_dim :]
+
+    def _critic_pre(self, mu: nets.Layers | nets.Stack, state_g: Tensor, joint_action: Tensor) -> Tensor:
+        """First-layer pre-activation of Q_n(s, a_1..a_N): b_0 + s @ w_0[:S] + a @ w_0[S:]."""
+        layers, w0s, w0a = self._split(mu)
+        return torch.baddbmm(torch.baddbmm(layers[0][1], state_g, w0s), joint_action, w0a)
+
+    def _critic_tail(self, mu: nets.Layers, pre: Tensor) -> Tensor:
+        """Q [G, B] from the first-layer pre-activation."""
+        return nets.forward(mu[1:], torch.relu(pre)).squeeze(-1)
+
+    def _prepare(self, batch: Batch) -> dict[str, Tensor]:
+        """Per-agent views of a sampled batch and the eq 9 targets y [G, B]."""
+        R, N, B, cfg = self.R, self.N, batch.state.shape[1], self.config
+        with torch.no_grad():
+            a_next = torch.tanh(nets.forward(nets.views(self.theta_target, self.actor_layout),
+                                             self._obs(batch.next_state)))  # a'_j = pi'_j(o'_j)
+            joint_next = self._expand(a_next.view(R, N, B, 2).transpose(1, 2).reshape(R, B, 2 * N))
+            mu_t = nets.views(self.mu_target, self.critic_layout)
+            q_next = self._critic_tail(mu_t, self._critic_pre(mu_t, self._expand(batch.next_state), joint_next))
+            reward = batch.reward.transpose(1, 2).reshape(self.G, B)
+            not_done = 1.0 - self._expand(batch.terminated)
+            y = reward + cfg.gamma * not_done * q_next  # eq 9 (bootstraps through time limits)
+        return {"obs": self._obs(batch.state), "state": self._expand(batch.state),
+                "joint_action": self._expand(batch.action.reshape(R, B, 2 * N)),
+                "own_action": self._per_agent(batch.action), "y": y}
+
+    def _losses(self, theta: nets.Layers, mu: nets.Stack, x: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Critic loss (eq 10) and actor loss (eq 11) per agent [G], from the same parameters."""
+        R, N, G = self.R, self.N, self.G
+        pre = self._critic_pre(mu, x["state"], x["joint_action"])  # Q_n(s, a_1..a_N), buffer actions
+        layers, _, w0a = self._split(mu)
+        critic_loss = (x["y"] - self._critic_tail(layers, pre)).pow(2).mean(1)  # eq 10
+        # eq 11: Q_n(s, a_1..a_N) with a_n = pi_n(o_n) and a_j (j != n) from the buffer
+        # (openai/maddpg). Swapping a_n in the joint action only changes the first layer by
+        # (pi_n - a_n) @ w_0[rows of a_n], so that is all that is recomputed; the critic is
+        # detached (the actor loss never moves mu), and row n uses critic n only.
+        pi = torch.tanh(nets.forward(theta, x["obs"]))  # [G, B, 2]
+        w_rnj = w0a.detach().reshape(R, N, N, 2, -1)  # [r, n, j, 2, H]
+        w_own = w_rnj.diagonal(dim1=1, dim2=2).permute(0, 3, 1, 2).reshape(G, 2, -1)  # j == n
+        pre_pi = torch.baddbmm(pre.detach(), pi - x["own_action"], w_own)
+        frozen = [(w.detach(), b.detach()) for w, b in layers]
+        actor_loss = -self._critic_tail(frozen, pre_pi).mean(1)
+        return critic_loss, actor_loss
+
+    def _clip_per_agent(self, grad: Tensor) -> None:
+        """clip_grad_norm_ semantics, but the norm is over each agent's own row."""
+        coef = (self.config.grad_clip / (grad.norm(dim=1) + 1e-6)).clamp_(max=1.0)
+        grad.mul_(coef[:, None])
+
+    def _gradient_step(self) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        cfg = self.config
+        idx = self.buffer.sample_indices(self.keys, self.counters["samples"], cfg.batch_size)
+        self.counters["samples"] += 1
+        x = self._prepare(self.buffer.sample(idx))
+        critic_loss, actor_loss = self._losses(self.theta.layers, self.mu, x)
+        # Agent n's losses depend only on row n of theta and mu, so one backward pass of the sum
+        # gives every agent the gradient of its own losses (eqs 10-11).
+        nets.backward(critic_loss.sum() + actor_loss.sum(), (self.theta, self.mu))
+        if cfg.grad_clip > 0:
+            self._clip_per_agent(self.theta.grad)
+            self._clip_per_agent(self.mu.grad)
+        self.optimizer.step()
+        self.counters["updates"] += 1
+        return critic_loss.detach(), actor_loss.detach(), x
+
+    # ---------------------------------------------------------------- eqs 12-18
+    def fedavg(self, p: Tensor) -> Tensor:
+        """theta_global = sum_n rho_n theta_n within each run (eqs 14-15), repeated to [G, P]."""
+        R, N = self.R, self.N
+        g = (p.view(R, N, -1) * self.rho().unsqueeze(-1)).sum(1, keepdim=True)
+        return g.expand(R, N, p.shape[1]).reshape(self.G, p.shape[1])
+
+    def _mix(self, local: Tensor, global_: Tensor) -> Tensor:
+        """theta*_n = alpha_n theta_n + (1 - alpha_n) theta_global (eqs 17-18)."""
+        alpha = self.alpha.reshape(self.G, 1)
+        return alpha * local + (1 - alpha) * global_
+
+    @torch.no_grad()
+    def _targets_and_aggregation(self, aggregate: bool, x: dict[str, Tensor]) -> None:
+        cfg = self.config
+        theta, mu = self.theta.flat, self.mu.flat
+        src_theta, src_mu = theta, mu
+        if aggregate and cfg.federated:
+            g_theta, g_mu = self.fedavg(theta), self.fedavg(mu)  # eqs 14-15
+            if cfg.algo == "f-maddpg":
+                theta.copy_(g_theta)  # distributed back: eval nets <- global
+                mu.copy_(g_mu)
+            else:
+                star_theta = self._mix(theta, g_theta)  # eq 17
+                star_mu = self._mix(mu, g_mu)  # eq 18
+                if cfg.algo == "apf-maddpg":
+                    self._adapt_alpha(star_theta, star_mu, g_theta, g_mu, x)
+                if cfg.personalize == "eval":  # second reading of eq 16: theta*_n replaces theta_n
+                    theta.copy_(star_theta)
+                    mu.copy_(star_mu)
+                else:  # Algorithm 1: theta*_n feeds the target update, eval nets stay local
+                    src_theta, src_mu = star_theta, star_mu
+            self.counters["aggregations"] += 1
+            self.counters["comm_bytes"] += 2 * self.N * self.comm_bytes_per_agent
+        tau = cfg.tau
+        self.theta_target.mul_(1 - tau).add_(src_theta, alpha=tau)  # eq 12
+        self.mu_target.mul_(1 - tau).add_(src_mu, alpha=tau)  # eq 13
+
+    def _adapt_alpha(self, star_theta: Tensor, star_mu: Tensor, g_theta: Tensor, g_mu: Tensor,
+                     x: dict[str, Tensor]) -> None:
+        """APFL step: alpha_n <- clip(alpha_n - eta * dL/dalpha_n, 0, 1).
+
+        dL/dalpha_n = <theta_n - theta_global, grad L(theta*_n)> for L = the actor loss at
+        theta*_n and the critic loss at mu*_n, on this round's last batch. Each inner product
+        is taken as a cosine (divided by both norms) so the two losses count equally whatever
+        their scales, and eta is a step in alpha units.
+        """
+        ts = nets.Stack(self.actor_layout, star_theta.clone())
+        ms = nets.Stack(self.critic_layout, star_mu.clone(), split_first=self.state_dim)
+        with torch.enable_grad():
+            critic_loss, actor_loss = self._losses(ts.layers, ms, x)
+            nets.backward(critic_loss.sum() + actor_loss.sum(), (ts, ms))
+
+        def cosine(d: Tensor, g: Tensor) -> Tensor:
+            return (d * g).sum(1) / (d.norm(dim=1) * g.norm(dim=1) + 1e-12)
+
+        d_alpha = 0.5 * (cosine(self.theta.flat - g_theta, ts.grad) + cosine(self.mu.flat - g_mu, ms.grad))
+        self.alpha.sub_(self.config.apf_lr * d_alpha.view(self.R, self.N)).clamp_(0.0, 1.0)
+
+    @property
+    def comm_bytes_per_agent(self) -> int:
+        """float32 bytes one agent uploads (and, again, downloads) per aggregation."""
+        return 4 * (self.actor_layout.per_net + self.critic_layout.per_net)
+
+    # ---------------------------------------------------------------- the cadence
+    def maybe_update(self, env_steps: int) -> dict[str, Any] | None:
+        """Run an update round if `env_steps` (vectorised env steps so far) calls for one.
+
+        A round is `updates_per_step` gradient steps, each followed by the soft target update;
+        every `aggregate_every`-th round, the last one aggregates first (Algorithm 1). Returns
+        None when no round ran, else the round's metrics: critic_loss / actor_loss [R, N]
+        (means over the round), alpha [R, N], comm_bytes (bytes up + down of all agents, per
+        run, in this round), updates, aggregated.
+        """
+        cfg = self.config
+        if (env_steps < cfg.warmup_steps or env_steps % cfg.update_every != 0
+                or len(self.buffer) < cfg.batch_size):
+            return None
+        aggregate = cfg.federated and (self.counters["rounds"] + 1) % cfg.aggregate_every == 0
+        comm_before = self.counters["comm_bytes"]
+        critic_sum = torch.zeros(self.G, device=self.device)
+        actor_sum = torch.zeros(self.G, device=self.device)
+        for i in range(cfg.updates_per_step):
+            critic_loss, actor_loss, x = self._gradient_step()
+            critic_sum += critic_loss
+            actor_sum += actor_loss
+            self._targets_and_aggregation(aggregate and i == cfg.updates_per_step - 1, x)
+        self.counters["rounds"] += 1
+        k = cfg.updates_per_step
+        return {
+            "critic_loss": (critic_sum / k).view(self.R, self.N).cpu().numpy(),
+            "actor_loss": (actor_sum / k).view(self.R, self.N).cpu().numpy(),
+            "alpha": self.alpha.cpu().numpy().copy(),
+            "comm_bytes": self.counters["comm_bytes"] - comm_before,
+            "updates": k,
+            "aggregated": aggregate,
+        }
+
+    # ---------------------------------------------------------------- checkpoints
+    def _families(self) -> dict[str, tuple[Tensor, nets.Layout]]:
+        return {"actor.eval": (self.theta.flat, self.actor_layout),
+                "actor.target": (self.theta_target, self.actor_layout),
+                "critic.eval": (self.mu.flat, self.critic_layout),
+                "critic.target": (self.mu_target, self.critic_layout)}
+
+    def state_dict(self, include_buffer: bool = False) -> dict[str, Tensor]:
+        """Flat name -> contiguous CPU tensor, ready for safetensors.
+
+        Per-layer weights `actor.eval.w0` [R, N, in, out] and biases `actor.eval.b0` [R, N, out]
+        (likewise actor.target, critic.eval, critic.target); Adam moments `adam.actor.exp_avg`
+        [R, N, P] (each row in the layer order of nets.Layout) and `adam.actor.step`; alpha [R, N];
+        `counter.*`; `rng.keys` (the buffer sampler's state with counter.samples); and `meta.*`
+        (config JSON as uint8, obs_index, seeds) so that `from_state_dict` can rebuild the
+        learner alone. The replay buffer is included only when asked (~85 MB at paper-45).
+        """
+        R, N = self.R, self.N
+        out: dict[str, Tensor] = {}
+        for name, (flat, layout) in self._families().items():
+            for i, (w, b) in enumerate(nets.views(flat.detach(), layout)):
+                out[f"{name}.w{i}"] = w.reshape(R, N, *w.shape[1:]).cpu().clone()
+                out[f"{name}.b{i}"] = b.reshape(R, N, -1).cpu().clone()
+        for name, p in (("actor", self.theta.flat), ("critic", self.mu.flat)):
+            for k, v in self.optimizer.state.get(p, {}).items():
+                out[f"adam.{name}.{k}"] = (v.view(R, N, -1) if v.dim() == 2 else v).cpu().clone()
+        out["alpha"] = self.alpha.cpu().clone()
+        out["rng.keys"] = self.keys.cpu().clone()
+        for k, v in self.counters.items():
+            out[f"counter.{k}"] = torch.tensor(v, dtype=torch.int64)
+        meta = json.dumps({"config": self.config.to_dict(), "state_dim": self.state_dim}).encode()
+        out["meta.config"] = torch.frombuffer(bytearray(meta), dtype=torch.uint8).clone()
+        out["meta.obs_index"] = self.obs_index.cpu().clone()
+        out["meta.seeds"] = torch.tensor(self.seeds, dtype=torch.int64)
+        if include_buffer:
+            out.update({k: v.cpu() for k, v in self.buffer.state_dict().items()})
+        return out
+
+    def load_state_dict(self, sd: Mapping[str, Tensor]) -> None:
+        """Restore what `state_dict` wrote (bit-exact); shapes must match this learner."""
+        try:
+            with torch.no_grad():
+                for name, (flat, layout) in self._families().items():
+                    for i, (w, b) in enumerate(nets.views(flat, layout)):
+                        w.copy_(sd[f"{name}.w{i}"].reshape(w.shape))
+                        b.copy_(sd[f"{name}.b{i}"].reshape(b.shape))
+                for name, p in (("actor", self.theta.flat), ("critic", self.mu.flat)):
+                    prefix = f"adam.{name}."
+                    st = {k[len(prefix):]: v.to(self.device).clone() for k, v in sd.items() if k.startswith(prefix)}
+                    if st:
+                        for k in ("exp_avg", "exp_avg_sq"):
+                            st[k] = st[k].reshape(p.shape)
+                        self.optimizer.state[p] = st
+                    else:
+                        self.optimizer.state.pop(p, None)
+                self.alpha.copy_(sd["alpha"])
+                self.keys.copy_(sd["rng.keys"])
+            for k in self.counters:
+                self.counters[k] = int(sd[f"counter.{k}"])
+            if "buffer.size" in sd:
+                self.buffer.load_state_dict(dict(sd))
+        except (KeyError, RuntimeError) as e:
+            raise DataError(f"checkpoint does not match this learner: {e}") from e
+
+    @classmethod
+    def from_state_dict(cls, sd: Mapping[str, Tensor], device: str | None = None) -> StackedMaddpg:
+        """Rebuild a learner (config, sizes, seeds) from a state dict alone and load it."""
+        try:
+            meta = json.loads(sd["meta.config"].numpy().tobytes().decode())
+            cfg_d = meta["config"] if device is None else {**meta["config"], "device": device}
+            learner = cls(LearnerConfig.from_dict(cfg_d), sd["meta.obs_index"].numpy(), meta["state_dim"],
+                          sd["meta.seeds"].tolist())
+        except (KeyError, ValueError) as e:
+            raise DataError(f"not a pfdrl learner checkpoint: {e}") from e
+        learner.load_state_dict(sd)
+        return learner
+
+    def check_finite(self) -> str | None:
+        """Name of the first tensor holding NaN or inf (divergence), or None."""
+        named = {k: v for k, (v, _) in self._families().items()}
+        named["alpha"] = self.alpha
+        for name, p in (("actor", self.theta.flat), ("critic", self.mu.flat)):
+            for k, v in self.optimizer.state.get(p, {}).items():
+                named[f"adam.{name}.{k}"] = v
+        for name, t in named.items():
+            if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+                return name
+        return None
+
+
+def greedy_policy(source: StackedMaddpg | Mapping[str, Tensor], run: int = 0
+                  ) -> Callable[[np.ndarray], np.ndarray]:
+    """A deterministic numpy policy obs [E, N, obs_dim] -> action [E, N, 2] float32 for one run.
+
+    `source` is a learner or a state dict (e.g. loaded from a safetensors checkpoint); the
+    actor weights are copied, so later training does not change the returned policy.
+    """
+    sd = source.state_dict() if isinstance(source, StackedMaddpg) else source
+    try:
+        n_layers = 1 + max(int(k[len("actor.eval.w"):]) for k in sd if k.startswith("actor.eval.w"))
+        layers = [(sd[f"actor.eval.w{i}"][run].float().clone(), sd[f"actor.eval.b{i}"][run].float().clone()[:, None, :])
+                  for i in range(n_layers)]
+    except (KeyError, IndexError, ValueError) as e:
+        raise DataError(f"no actor for run {run} in this checkpoint: {e}") from e
+    N, obs_dim = layers[0][0].shape[:2]
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs)
+        if obs.ndim != 3 or obs.shape[1:] != (N, obs_dim):
+            raise ValueError(f"obs must have shape [E, N={N}, obs_dim={obs_dim}], got {list(obs.shape)}")
+        with torch.no_grad():
+            x = torch.as_tensor(obs, dtype=torch.float32).transpose(0, 1)  # [N, E, obs_dim]
+            a = torch.tanh(nets.forward(layers, x)).transpose(0, 1)
+        return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32)
+
+    return policy

@@ -1,0 +1,127 @@
+"""Stacked MLPs: the G = R * N actors (or critics) of R runs x N agents in one flat tensor.
+
+A network family lives in one float32 tensor `flat [G, P']` (P parameters, zero-padded to P'):
+row g = r * N + n is stacked network g, and layer i is the pair of views w_i [G, in_i, out_i] (x @ w, the transpose of
+nn.Linear.weight) and b_i [G, 1, out_i] into each row. Forward passes are `torch.baddbmm` over
+the G axis (strided batches are free for bmm), so there is no Python loop over agents or runs;
+Adam, per-agent clipping, aggregation, mixing and soft updates are single row-wise ops on `flat`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+Layers = list[tuple[torch.Tensor, torch.Tensor]]
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Offsets of the layers of an MLP with sizes (in, hidden..., out) in a parameter row."""
+
+    sizes: tuple[int, ...]
+    count: int  # G, the number of stacked networks
+
+    @property
+    def layers(self) -> list[tuple[int, int, int]]:
+        """(fan_in, fan_out, offset of w_i; b_i follows it) per layer."""
+        out, off = [], 0
+        for fan_in, fan_out in zip(self.sizes[:-1], self.sizes[1:], strict=True):
+            out.append((fan_in, fan_out, off))
+            off += fan_in * fan_out + fan_out
+        return out
+
+    @property
+    def per_net(self) -> int:
+        """Parameters of one network (P)."""
+        return sum(i * o + o for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True))
+
+    @property
+    def row(self) -> int:
+        """Row length of `flat`: P padded with zeros to a multiple of 16 floats (64 bytes).
+
+        Vectorised element-wise kernels (fused Adam) treat a tensor's tail and cache-line task
+        boundaries with other instructions; aligned rows put every run's parameters in the
+        same positions relative to them, so R stacked runs stay bit-identical to each alone.
+        """
+        return -(-self.per_net // 16) * 16
+
+    def matmul_macs(self) -> int:
+        """Multiply-accumulates of one forward pass, per sample and network."""
+        return sum(i * o for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True))
+
+
+def views(flat: torch.Tensor, layout: Layout) -> Layers:
+    """[(w [G, in, out], b [G, 1, out])] views into the rows of `flat [G, P]`."""
+    G = flat.shape[0]
+    return [(flat[:, off : off + i * o].view(G, i, o), flat[:, off + i * o : off + i * o + o].view(G, 1, o))
+            for i, o, off in layout.layers]
+
+
+class Stack:
+    """One family (all actors or all critics): parameters `flat [G, P]`, `grad [G, P]`, and
+    leaf per-layer `layers` that alias `flat` (Adam's in-place steps on `flat` move them too)."""
+
+    def __init__(self, layout: Layout, flat: torch.Tensor, split_first: int | None = None) -> None:
+        self.layout, self.flat = layout, flat
+        self.grad = torch.zeros_like(flat)
+        self.flat.grad = self.grad
+        self.layers: Layers = [(w.requires_grad_(True), b.requires_grad_(True))
+                               for w, b in views(flat.detach(), layout)]
+        self._grad_views = [t for wb in views(self.grad, layout) for t in wb]
+        # w_0[:k] and w_0[k:] (the critic's state and action rows) as leaves of their own, so
+        # autograd never slices w_0 (they are contiguous pieces of the same row).
+        self.split: tuple[torch.Tensor, torch.Tensor] | None = None
+        if split_first is not None:
+            k, w0 = split_first, self.layers[0][0]
+            self.split = (w0.detach()[:, :k].requires_grad_(True), w0.detach()[:, k:].requires_grad_(True))
+            gw0 = self._grad_views[0]
+            self._grad_views[0:1] = [gw0[:, :k], gw0[:, k:]]
+
+    def leaves(self) -> list[torch.Tensor]:
+        first = list(self.split) if self.split is not None else [self.layers[0][0]]
+        return first + [t for wb in self.layers for t in wb][1:]
+
+
+def backward(loss: torch.Tensor, stacks: Sequence[Stack]) -> None:
+    """Gradients of `loss` into each stack's flat `grad` (overwritten, not accumulated)."""
+    leaves = [t for st in stacks for t in st.leaves()]
+    grads = torch.autograd.grad(loss, leaves)
+    dst = [g for st in stacks for g in st._grad_views]
+    for d, g in zip(dst, grads, strict=True):
+        d.copy_(g)
+
+
+def init_flat(layout: Layout, runs: int, generators: Sequence[torch.Generator]) -> torch.Tensor:
+    """Parameters [G, P] of R runs x N = G / R nets, initialised like nn.Linear's default.
+
+    Kaiming-uniform with a = sqrt(5): weights and biases of a layer with fan_in k are
+    U(-1/sqrt(k), 1/sqrt(k)). Run r draws, per layer, weights [N, out, in] then biases [N, out]
+    from `generators[r]` only, so its init does not depend on the other runs.
+    """
+    N = layout.count // runs
+    flat = torch.zeros(layout.count, layout.row)
+    for r, g in enumerate(generators):
+        for (w, b), fan_in, fan_out in zip(views(flat, layout), layout.sizes[:-1], layout.sizes[1:], strict=True):
+            bound = 1.0 / math.sqrt(fan_in)
+            w[r * N : (r + 1) * N] = (torch.rand(N, fan_out, fan_in, generator=g) * (2 * bound) - bound).transpose(1, 2)
+            b[r * N : (r + 1) * N, 0] = torch.rand(N, fan_out, generator=g) * (2 * bound) - bound
+    return flat
+
+
+def forward(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor,
+            first: torch.Tensor | None = None) -> torch.Tensor:
+    """ReLU MLP on x [G, B, in] -> [G, B, out] (no output activation).
+
+    `first`, when given, replaces b_0 as the addend of the first layer (the critic passes
+    b_0 + s @ w_0[:S] there and x = the joint action).
+    """
+    h = x
+    for i, (w, b) in enumerate(layers):
+        h = torch.baddbmm(first if i == 0 and first is not None else b, h, w)
+        if i < len(layers) - 1:
+            h = torch.relu_(h)  # in place: baddbmm's backward does not need its output
+    return h

@@ -1,0 +1,87 @@
+"""Replay buffer: ring wrap-around, shapes, obs gathers, counter-based sampling."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pfdrl_cli.learn.buffer import ReplayBuffer, run_keys, splitmix64, splitmix64_ref
+from pfdrl_cli.sim import UavMecEnv, load_scenario
+
+
+def _fill(buf: ReplayBuffer, start: int, E: int) -> None:
+    R, S, N = buf.runs, buf.state_dim, buf.num_agents
+    v = np.arange(start, start + E, dtype=np.float64)
+    r_off = 1000.0 * np.arange(R)[:, None]
+    base = (v[None, :] + r_off)  # [R, E]
+    buf.add(np.repeat(base[..., None], S, -1), np.repeat(base[..., None, None], N, -2).repeat(2, -1),
+            np.repeat(base[..., None], N, -1), np.repeat(base[..., None], S, -1) + 0.5, (base % 2 == 0))
+
+
+def test_ring_wraps_around_and_keeps_the_newest() -> None:
+    buf = ReplayBuffer(runs=2, capacity=5, state_dim=3, num_agents=2)
+    _fill(buf, 0, 3)
+    assert len(buf) == 3 and buf.ptr == 3
+    _fill(buf, 3, 4)  # 7 transitions into 5 slots: 5, 6 overwrite 0, 1
+    assert len(buf) == 5 and buf.ptr == 2
+    assert buf.data["state"][0, :, 0].tolist() == [5, 6, 2, 3, 4]
+    assert buf.data["state"][1, :, 0].tolist() == [1005, 1006, 1002, 1003, 1004]
+    assert buf.data["next_state"][0, :, 1].tolist() == [5.5, 6.5, 2.5, 3.5, 4.5]
+    assert buf.data["terminated"][0].tolist() == [0, 1, 1, 0, 1]
+    assert buf.data["action"].shape == (2, 5, 2, 2) and buf.data["action"].dtype == torch.float32
+
+
+def test_sample_gathers_the_right_rows_per_run() -> None:
+    buf = ReplayBuffer(runs=2, capacity=8, state_dim=3, num_agents=2)
+    _fill(buf, 0, 8)
+    idx = torch.tensor([[7, 0, 3], [1, 1, 6]])
+    b = buf.sample(idx)
+    assert b.state[:, :, 0].tolist() == [[7, 0, 3], [1001, 1001, 1006]]
+    assert b.action.shape == (2, 3, 2, 2) and b.reward.shape == (2, 3, 2) and b.terminated.shape == (2, 3)
+    assert b.reward[1, 2].tolist() == [1006, 1006]
+
+
+def test_add_rejects_wrong_shapes() -> None:
+    buf = ReplayBuffer(runs=1, capacity=8, state_dim=3, num_agents=2)
+    with pytest.raises(ValueError, match="action must have shape"):
+        buf.add(np.zeros((1, 2, 3)), np.zeros((1, 2, 2)), np.zeros((1, 2, 2)), np.zeros((1, 2, 3)), np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="terminated"):
+        buf.add(np.zeros((2, 3)), np.zeros((2, 2, 2)), np.zeros((2, 2)), np.zeros((2, 3)), np.zeros(2))
+
+
+def test_splitmix_matches_the_reference_and_indices_are_in_range() -> None:
+    xs = [0, 1, 12345, 2**62 + 7]
+    got = splitmix64(torch.tensor(xs, dtype=torch.int64)).tolist()
+    assert [g & (2**64 - 1) for g in got] == [splitmix64_ref(x) for x in xs]
+    buf = ReplayBuffer(runs=3, capacity=100, state_dim=2, num_agents=1)
+    z = np.zeros
+    buf.add(z((3, 37, 2)), z((3, 37, 1, 2)), z((3, 37, 1)), z((3, 37, 2)), z((3, 37)))
+    keys = run_keys(torch.tensor([1, 2, 1]))
+    idx = buf.sample_indices(keys, 4, 5000)
+    assert idx.min() >= 0 and idx.max() < 37
+    assert torch.equal(idx[0], idx[2]) and not torch.equal(idx[0], idx[1])  # a run's draws depend on its seed only
+    counts = torch.bincount(idx[0], minlength=37).float()
+    assert counts.std() / counts.mean() < 0.15  # roughly uniform
+    assert not torch.equal(buf.sample_indices(keys, 5, 5000), idx)
+
+
+def test_observations_rebuilt_from_states_equal_the_env_observations() -> None:
+    from pfdrl_cli.learn import LearnerConfig, StackedMaddpg
+    env = UavMecEnv(load_scenario("smoke"), num_envs=3, seed=4)
+    obs = env.reset()
+    learner = StackedMaddpg(LearnerConfig.from_preset("smoke"), env.obs_index, env.state_dim)
+    s = torch.as_tensor(env.state(), dtype=torch.float32)[None]  # [1, E, S]
+    got = learner._obs(s).reshape(env.scenario.num_uavs, 3, -1).transpose(0, 1)
+    assert torch.equal(got, torch.as_tensor(obs, dtype=torch.float32))
+
+
+def test_state_dict_round_trip() -> None:
+    buf = ReplayBuffer(runs=1, capacity=6, state_dim=3, num_agents=2)
+    _fill(buf, 0, 5)
+    _fill(buf, 5, 3)
+    other = ReplayBuffer(runs=1, capacity=6, state_dim=3, num_agents=2)
+    other.load_state_dict(buf.state_dict())
+    assert (other.ptr, other.size) == (buf.ptr, buf.size)
+    for k in buf.data:
+        assert torch.equal(other.data[k], buf.data[k])

@@ -1,0 +1,72 @@
+"""LearnerConfig: validation names the field, dict round trip, presets. (No torch needed.)"""
+
+from __future__ import annotations
+
+import pytest
+
+from pfdrl_cli.errors import UsageError
+from pfdrl_cli.learn.config import PRESETS, LearnerConfig
+
+
+def test_defaults_match_the_documented_values() -> None:
+    c = LearnerConfig()
+    assert (c.lr_actor, c.lr_critic, c.gamma, c.tau) == (1e-4, 1e-3, 0.95, 0.01)
+    assert (c.batch_size, c.buffer_size, c.hidden, c.grad_clip) == (256, 100_000, (64, 64), 0.5)
+    assert (c.alpha, c.rho, c.personalize, c.device) == (0.7, "uniform", "target", "cpu")
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("alpha", 1.5), ("alpha", -0.1), ("gamma", 2.0), ("tau", 0.0), ("batch_size", 0), ("buffer_size", -1),
+    ("algo", "ppo"), ("rho", "size"), ("personalize", "both"), ("hidden", (64, 0)), ("hidden", ()),
+    ("update_every", 0), ("updates_per_step", 0), ("aggregate_every", 0), ("lr_actor", 0.0),
+    ("batch_size", 2.5), ("warmup_steps", -1), ("alpha_init", 2.0), ("device", "tpu"), ("lr_critic", float("nan")),
+    ("batch_size", True),
+])
+def test_bad_values_raise_one_line_naming_the_field(field: str, value: object) -> None:
+    with pytest.raises(UsageError) as e:
+        LearnerConfig(**{field: value})  # type: ignore[arg-type]
+    msg = str(e.value)
+    assert field in msg and "\n" not in msg
+
+
+def test_batch_must_fit_the_buffer() -> None:
+    with pytest.raises(UsageError, match="batch_size"):
+        LearnerConfig(batch_size=512, buffer_size=100)
+
+
+def test_dict_round_trip_and_unknown_keys() -> None:
+    c = LearnerConfig(algo="apf-maddpg", hidden=(32, 16), alpha=0.3, rho="buffer")
+    d = c.to_dict()
+    assert d["hidden"] == [32, 16]
+    assert LearnerConfig.from_dict(d) == c
+    with pytest.raises(UsageError, match="unknown learner option 'lr'"):
+        LearnerConfig.from_dict({"lr": 1e-3})
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_presets_are_valid(preset: str) -> None:
+    c = LearnerConfig.from_preset(preset, algo="f-maddpg")
+    assert c.algo == "f-maddpg"
+    assert LearnerConfig.from_dict(c.to_dict()) == c
+
+
+def test_paper_preset_is_algorithm_1_cadence() -> None:
+    c = LearnerConfig.from_preset("paper")
+    assert (c.update_every, c.updates_per_step, c.aggregate_every, c.batch_size) == (1, 1, 1, 256)
+    with pytest.raises(UsageError, match="preset"):
+        LearnerConfig.from_preset("fast")
+
+
+def test_noise_decays_linearly_per_episode() -> None:
+    c = LearnerConfig(noise_std_start=0.4, noise_std_end=0.1, noise_decay_episodes=10)
+    assert c.noise_std(0) == pytest.approx(0.4)
+    assert c.noise_std(5) == pytest.approx(0.25)
+    assert c.noise_std(10) == c.noise_std(1000) == pytest.approx(0.1)
+
+
+def test_config_module_does_not_import_torch() -> None:
+    import subprocess
+    import sys
+    code = "import sys, pfdrl_cli.learn.config; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
