@@ -218,7 +218,10 @@ def test_evaluate_usage_errors(tmp_path, capsys, run_dir):
     )
     fails(capsys, ["evaluate", "--policy", "hover", "--scenario", "nope"], 2, "unknown scenario")
     fails(capsys, ["evaluate"], 2, "--policy")
-    fails(capsys, ["evaluate", str(run_dir)], 2, "needs the learners")
+    fails(capsys, ["evaluate", str(run_dir)], 1, "holds no checkpoint")  # a baseline run has no policy to load
+    fails(capsys, ["evaluate", str(run_dir), "--policy", "hover"], 2, "not both")
+    fails(capsys, ["evaluate", str(tmp_path / "missing")], 2, "no such file")
+    fails(capsys, ["evaluate", "--policy", "hover", "--against", "random"], 2, "need a trained RUN")
 
 
 def test_info_json(capsys, run_dir):

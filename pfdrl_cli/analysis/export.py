@@ -76,8 +76,8 @@ def export(run: Run, out_dir: Path, fmt: str) -> list[Path]:
             n = len(cols[keys[0]])
             with open(path, "w") as f:
                 f.write(",".join(keys) + "\n")
-                rows = np.column_stack([np.asarray(cols[k], dtype=object) for k in keys]) if n else []
-                for row in rows:
+                rows = np.column_stack([np.asarray(cols[k], dtype=object) for k in keys]) if n else None
+                for row in rows if rows is not None else ():
                     f.write(",".join(_fmt(v) for v in row) + "\n")
         paths.append(path)
     return paths

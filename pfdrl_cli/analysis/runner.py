@@ -56,7 +56,9 @@ def cell_state(cell: Cell, out: Path) -> str:
 def plan_tasks(cells: list[Cell], out: Path, *, batch_runs: bool, jobs: int, command: str, num_envs: int,
                record: str, checkpoint_every: int, personalize: str | None) -> tuple[list[Task], list[Cell]]:
     """Tasks to run and the cells that are already done."""
-    done, resume, fresh = [], [], []
+    done: list[Cell] = []
+    resume: list[Cell] = []
+    fresh: list[Cell] = []
     for c in cells:
         {"done": done, "resume": resume, "fresh": fresh}[cell_state(c, out)].append(c)
     threads = max(1, (os.cpu_count() or 1) // max(jobs, 1))

@@ -90,7 +90,8 @@ def command(
         jobs = jobs or os.cpu_count() or 1
         check_range(jobs, "--jobs", 1)
         alpha_list = parse_float_list(alphas, "--alphas", 0.0, 1.0) if alphas else None
-        het_list = parse_float_list(heterogeneity, "--heterogeneity", 0.0, 1.0) if heterogeneity else [None]
+        het_list: list[float | None] = (list(parse_float_list(heterogeneity, "--heterogeneity", 0.0, 1.0))
+                                        if heterogeneity else [None])
         from pfdrl_cli.commands.train import PRESETS, _check_record
 
         if preset not in PRESETS:

@@ -149,7 +149,10 @@ def evaluate_trained(
             rng = np.random.default_rng(np.random.SeedSequence([eval_seed, 0x706F6C]))
             base = POLICIES[name]
             summaries: list[dict[str, Any]] = []
-            for event in run_policy_episodes(sc, lambda o, b=base, g=rng: b(o, sc, g), episodes=episodes,
+            def policy_fn(o: np.ndarray, b: Any = base, g: np.random.Generator = rng) -> np.ndarray:
+                return b(o, sc, g)
+
+            for event in run_policy_episodes(sc, policy_fn, episodes=episodes,
                                              num_envs=result["num_envs"], seed=eval_seed, writer=None, phase="eval"):
                 summaries.extend(event["summaries"])
             result["against"][name] = aggregate(summaries)
