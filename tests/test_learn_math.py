@@ -49,8 +49,9 @@ def mlp(params: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> tor
     return x
 
 
-def hand_losses(sd: dict[str, torch.Tensor], batch: Batch, gamma: float, r: int = 0) -> tuple[list[float], list[float]]:
-    """Eqs 9-11 with a loop over agents, from the state dict alone."""
+def hand_losses(sd: dict[str, torch.Tensor], batch: Batch, gamma: float, r: int = 0,
+                actor_reg: float = 0.0) -> tuple[list[float], list[float]]:
+    """Eqs 9-11 with a loop over agents, from the state dict alone (plus openai/maddpg's p_reg)."""
     s, a, rew, s2, term = (t[r] for t in (batch.state, batch.action, batch.reward, batch.next_state, batch.terminated))
     idx = torch.as_tensor(OBS_INDEX)
     a2 = [torch.tanh(mlp(layer_params(sd, "actor.target", r, j), s2[:, idx[j]])) for j in range(N)]
@@ -61,8 +62,10 @@ def hand_losses(sd: dict[str, torch.Tensor], batch: Batch, gamma: float, r: int 
         q = mlp(layer_params(sd, "critic.eval", r, n), torch.cat([s, a.reshape(len(s), -1)], 1))[:, 0]
         critic.append(float(((y - q) ** 2).mean()))  # eq 10
         acts = [a[:, j] for j in range(N)]
-        acts[n] = torch.tanh(mlp(layer_params(sd, "actor.eval", r, n), s[:, idx[n]]))
-        actor.append(float(-mlp(layer_params(sd, "critic.eval", r, n), torch.cat([s, *acts], 1)).mean()))  # eq 11
+        h = mlp(layer_params(sd, "actor.eval", r, n), s[:, idx[n]])
+        acts[n] = torch.tanh(h)
+        q_pi = mlp(layer_params(sd, "critic.eval", r, n), torch.cat([s, *acts], 1))
+        actor.append(float(-q_pi.mean() + actor_reg * (h**2).mean()))  # eq 11 + regulariser
     return critic, actor
 
 
@@ -79,7 +82,7 @@ def test_critic_and_actor_losses_equal_eqs_9_to_11_per_agent() -> None:
     batch, x = sample(learner)
     critic, actor = learner._losses(learner.theta.layers, learner.mu, x)
     for r in range(2):
-        want_c, want_a = hand_losses(learner.state_dict(), batch, learner.config.gamma, r)
+        want_c, want_a = hand_losses(learner.state_dict(), batch, learner.config.gamma, r, learner.config.actor_reg)
         np.testing.assert_allclose(critic.view(2, N)[r].detach().numpy(), want_c, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(actor.view(2, N)[r].detach().numpy(), want_a, rtol=1e-5, atol=1e-6)
 

@@ -30,6 +30,7 @@ class LearnerConfig:
     buffer_size: int = 100_000  # transitions per run
     hidden: tuple[int, ...] = (64, 64)
     grad_clip: float = 0.5  # per-agent gradient-norm clip (0 disables)
+    actor_reg: float = 1e-3  # weight of mean(pre-tanh actor output^2) in the actor loss (openai/maddpg)
     noise_std_start: float = 0.3  # Gaussian exploration noise, linear decay per episode
     noise_std_end: float = 0.05
     noise_decay_episodes: int = 300
@@ -69,7 +70,7 @@ class LearnerConfig:
                      "updates_per_step", "aggregate_every", "noise_decay_episodes"):
             if getattr(self, name) <= 0:
                 _bad(name, getattr(self, name), "> 0")
-        for name in ("grad_clip", "noise_std_start", "noise_std_end", "warmup_steps", "apf_lr"):
+        for name in ("grad_clip", "actor_reg", "noise_std_start", "noise_std_end", "warmup_steps", "apf_lr"):
             if getattr(self, name) < 0:
                 _bad(name, getattr(self, name), ">= 0")
         for name in ("gamma", "tau", "alpha", "alpha_init"):

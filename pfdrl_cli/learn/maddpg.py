@@ -183,12 +183,15 @@ class StackedMaddpg:
         # (openai/maddpg). Swapping a_n in the joint action only changes the first layer by
         # (pi_n - a_n) @ w_0[rows of a_n], so that is all that is recomputed; the critic is
         # detached (the actor loss never moves mu), and row n uses critic n only.
-        pi = torch.tanh(nets.forward(theta, x["obs"]))  # [G, B, 2]
+        h = nets.forward(theta, x["obs"])  # [G, B, 2] pre-tanh actor output
+        pi = torch.tanh(h)
         w_rnj = w0a.detach().reshape(R, N, N, 2, -1)  # [r, n, j, 2, H]
         w_own = w_rnj.diagonal(dim1=1, dim2=2).permute(0, 3, 1, 2).reshape(G, 2, -1)  # j == n
         pre_pi = torch.baddbmm(pre.detach(), pi - x["own_action"], w_own)
         frozen = [(w.detach(), b.detach()) for w, b in layers]
         actor_loss = -self._critic_tail(frozen, pre_pi).mean(1)
+        if self.config.actor_reg > 0:  # keeps tanh out of saturation, as openai/maddpg's p_reg does
+            actor_loss = actor_loss + self.config.actor_reg * h.pow(2).mean((1, 2))
         return critic_loss, actor_loss
 
     def _clip_per_agent(self, grad: Tensor) -> None:
