@@ -82,7 +82,9 @@ def test_out_holding_a_run_is_refused_and_untouched(tmp_path: Path, capsys):
 
 @pytest.mark.parametrize("args,needle", [
     (["--episodes", "0"], "--episodes must be >= 1"),
-    (["--alpha", "1.5"], "--alpha must be <= 1.0"),
+    (["--alpha", "1.5"], "--alpha must be in [0, 1]"),
+    (["--lr-actor", "-1"], "--lr-actor must be > 0"),
+    (["--hidden", "64,x"], "--hidden"),
     (["--algo", "dqn"], "unknown algorithm 'dqn'"),
     (["--preset", "fast"], "unknown preset 'fast'"),
     (["--record", "every:0"], "--record"),
@@ -150,3 +152,50 @@ def test_sigterm_finishes_the_episode_checkpoints_and_resumes(tmp_path: Path):
                            "--episodes", str(res["episodes"] + 2), "--json"], capture_output=True, timeout=120)
     assert done.returncode == 0, done.stderr.decode()
     assert json.loads(done.stdout)["episodes"] == res["episodes"] + 2
+
+
+def test_config_file_reproduces_a_run_exactly_and_flags_override(tmp_path: Path, capsys):
+    from pfdrl_cli.config_file import read_config
+
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    assert _train(capsys, "--episodes", "4", "--seed", "7", "--alpha", "0.5", "--lr-critic", "0.002",
+                  "--hidden", "32,32", "--checkpoint-every", "2", "--out", str(a))[0] == 0
+    cfg = read_config(a / "config.toml")
+    assert cfg["learner"]["alpha"] == 0.5 and cfg["learner"]["hidden"] == [32, 32]
+    assert cfg["train"]["seed"] == 7 and cfg["scenario"]["num_users"] == 6
+    assert main(["train", "--config", str(a / "config.toml"), "--out", str(b), "--json"]) == 0
+    capsys.readouterr()
+    la, lb = open_log(a), open_log(b)
+    for ea, eb in zip(la.episodes(), lb.episodes(), strict=True):  # identical apart from wall-clock fields
+        for key in ("episode", "env_seed", "return", "avg_rate_bps", "energy_j", "violations", "initial_user_xy"):
+            assert np.array_equal(np.asarray(ea[key]), np.asarray(eb[key])), key
+    np.testing.assert_array_equal([m["critic_loss"] for m in la.train_metrics()],
+                                  [m["critic_loss"] for m in lb.train_metrics()])  # NaN (no update yet) == NaN
+    for k in la.recorded_episodes():
+        sa, sb = la.steps(k, raw=True), lb.steps(k, raw=True)
+        assert all(np.array_equal(sa[f], sb[f]) for f in sa)
+    ca, _ = la.load_checkpoint("ep4")
+    cb, _ = lb.load_checkpoint("ep4")
+    assert all(np.array_equal(ca[k], cb[k]) for k in ca)
+    # a flag overrides the file
+    assert main(["train", "--config", str(a / "config.toml"), "--alpha", "0.9", "--episodes", "2",
+                 "--out", str(c), "--json"]) == 0
+    capsys.readouterr()
+    assert read_config(c / "config.toml")["learner"]["alpha"] == 0.9
+
+
+@pytest.mark.parametrize("text,needle", [
+    ("[learner]\nalpha = 2.0\n", "alpha must be in [0, 1]"),
+    ("[learner]\nlr_actr = 0.1\n", "unknown learner option 'lr_actr'"),
+    ("[train]\nepisodes = \"many\"\n", "key 'train.episodes' must be int"),
+    ("[training]\n", "unknown table [training]"),
+    ("[scenario]\nnum_users = -3\n", "key 'num_users' must be > 0"),
+    ("[train\n", "TOML syntax error"),
+])
+def test_bad_config_files_give_one_line_naming_the_file(tmp_path: Path, capsys, text, needle):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    assert main(["train", "--config", str(p), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and str(p) in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()

@@ -7,11 +7,13 @@ Ctrl-C or SIGTERM finishes the episode in flight, writes a checkpoint and prints
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import typer
 
@@ -49,72 +51,159 @@ def resolve_scenario(scenario: str | None, users: int | None, uavs: int | None, 
     return load_scenario(name, **overrides)
 
 
-def command(
+def _command(
     users: int = typer.Option(None, "--users", help="Number of ground users M (30 or 45 pick the paper presets)."),
     uavs: int = typer.Option(None, "--uavs", help="Number of UAVs N (default: the scenario's, 4)."),
     scenario: str = typer.Option(None, "--scenario", help="Scenario preset name or .toml path (default paper-30/-45)."),
-    algo: str = typer.Option("pf-maddpg", "--algo", help="maddpg | f-maddpg | pf-maddpg | apf-maddpg."),
-    alpha: float = typer.Option(None, "--alpha", help="Mixing weight alpha in [0, 1] (eqs 17-18; default 0.7)."),
-    personalize: str = typer.Option(None, "--personalize", help="Where theta* goes: target (Algorithm 1) | eval."),
-    aggregate_every: int = typer.Option(None, "--aggregate-every", help="Update rounds between aggregations."),
-    rho: str = typer.Option(None, "--rho", help="Aggregation weights rho_n: uniform | buffer."),
+    config: Path = typer.Option(None, "--config", help="A config.toml (e.g. runs/<run>/config.toml); flags "
+                                "override it."),
     episodes: int = typer.Option(None, "--episodes", help="Training episodes of episode_slots (200) slots each "
                                  f"[default: {DEFAULT_EPISODES}; with --resume: the run's own total]."),
-    envs: int = typer.Option(1, "--envs", help="Episodes simulated in parallel (each logged as its own episode)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of everything (networks, episodes, noise)."),
-    preset: str = typer.Option("cpu", "--preset", help="Update cadence: cpu (default) | paper (Algorithm 1) | smoke."),
-    device: str = typer.Option("cpu", "--device", help="Torch device: cpu | cuda."),
+    envs: int = typer.Option(None, "--envs", help="Episodes simulated in parallel, each logged as its own episode "
+                             "[default: 1]."),
+    seed: int = typer.Option(None, "--seed", help="Seed of everything: networks, episodes, noise [default: 0]."),
+    preset: str = typer.Option(None, "--preset", help="Learner defaults: cpu (the default cadence) | paper "
+                               "(Algorithm 1: one update and aggregation per slot) | smoke (tiny, for CI)."),
     out: Path = typer.Option(None, "--out", help="Run directory (created; refused if it holds another run)."),
-    record: str = typer.Option("all", "--record", help="Which episodes' slots to log: all | every:K | summary."),
-    checkpoint_every: int = typer.Option(50, "--checkpoint-every", help="Episodes between checkpoints (0: end only)."),
+    record: str = typer.Option(None, "--record", help="Which episodes' slots to log: all | every:K | summary "
+                               "[default: all]."),
+    checkpoint_every: int = typer.Option(None, "--checkpoint-every", help="Episodes between checkpoints, 0: at the "
+                                         "end only [default: 50]."),
     resume: Path = typer.Option(None, "--resume", help="Continue the run in this directory from its last checkpoint."),
-    foxglove: bool = typer.Option(False, "--foxglove", help="Also log /foxglove/scene for Foxglove's 3D panel."),
+    foxglove: bool = typer.Option(None, "--foxglove/--no-foxglove", help="Also log /foxglove/scene for Foxglove."),
     json_out: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
+    **learner_flags: Any,
 ) -> None:
     from pfdrl_cli.commands.common import check_range
+    from pfdrl_cli.learn.config import LearnerConfig
 
+    file = _read_config(config) if config is not None else {"train": {}, "learner": {}, "scenario": {}}
+    ft = file["train"]
+    episodes = episodes if episodes is not None else ft.get("episodes")
+    envs = envs if envs is not None else ft.get("envs", 1)
+    seed = seed if seed is not None else ft.get("seed", 0)
+    preset = preset or ft.get("preset", "cpu")
+    record = record or ft.get("record", "all")
+    checkpoint_every = checkpoint_every if checkpoint_every is not None else ft.get("checkpoint_every", 50)
+    foxglove = foxglove if foxglove is not None else ft.get("foxglove", False)
     if episodes is not None:
         check_range(episodes, "--episodes", 1)
     check_range(envs, "--envs", 1, 1024)
     check_range(checkpoint_every, "--checkpoint-every", 0)
+    check_range(seed, "--seed", 0)
     if users is not None:
         check_range(users, "--users", 1)
     if uavs is not None:
         check_range(uavs, "--uavs", 1)
-    if alpha is not None:
-        check_range(alpha, "--alpha", 0.0, 1.0)
-    if algo not in ALGOS:
-        raise UsageError(f"--algo: unknown algorithm '{algo}' (allowed: {', '.join(ALGOS)})")
     if preset not in PRESETS:
         raise UsageError(f"--preset: unknown preset '{preset}' (allowed: {', '.join(PRESETS)})")
+    algo = learner_flags.get("algo") or file["learner"].get("algo", "pf-maddpg")
+    if algo not in ALGOS:
+        raise UsageError(f"--algo: unknown algorithm '{algo}' (allowed: {', '.join(ALGOS)})")
     _check_record(record)
+    device = learner_flags.get("device") or file["learner"].get("device", "cpu")
     _check_device(device)
     if episodes is not None and episodes % envs:
         raise UsageError(f"--episodes ({episodes}) must be a multiple of --envs ({envs})")
 
     if resume is not None:
+        if config is not None:
+            raise UsageError("--resume continues a run with its own configuration; --config does not apply")
         spec = _resume_spec(resume, episodes, record, device)
     else:
-        sc = resolve_scenario(scenario, users, uavs)
-        from pfdrl_cli.learn import LearnerConfig
-
+        sc = _resolve_train_scenario(scenario, users, uavs, file["scenario"], config)
+        flags = {k: _parse_flag(k, v) for k, v in learner_flags.items() if v is not None}
         try:
-            cfg = LearnerConfig.from_preset(preset, algo=algo, alpha=alpha, personalize=personalize,
-                                            aggregate_every=aggregate_every, rho=rho, device=device)
+            cfg = LearnerConfig.from_preset(preset, **{**file["learner"], **flags})
         except UsageError as e:
-            raise UsageError(str(e).replace("learner option ", "--").replace("_", "-")) from None
-        run_dir = prepare_out_dir(out or default_run_dir(sc.name, algo, seed), resume=False)
+            raise _learner_error(str(e), flags, config) from None
+        run_dir = prepare_out_dir(out or default_run_dir(sc.name, cfg.algo, seed), resume=False)
+        from pfdrl_cli.config_file import write_config
         from pfdrl_cli.training import TrainSpec
 
-        spec = TrainSpec(scenario=sc, learner=cfg, episodes=episodes or DEFAULT_EPISODES, seeds=(seed,),
-                         run_dirs=(run_dir,),
-                         num_envs=envs, record=record, checkpoint_every=checkpoint_every, foxglove=foxglove,
+        n_episodes = episodes or DEFAULT_EPISODES
+        write_config(run_dir / "config.toml",
+                     {"episodes": n_episodes, "envs": envs, "seed": seed, "preset": preset, "record": record,
+                      "checkpoint_every": checkpoint_every, "foxglove": bool(foxglove)},
+                     cfg.to_dict(), sc.to_dict())
+        spec = TrainSpec(scenario=sc, learner=cfg, episodes=n_episodes, seeds=(seed,), run_dirs=(run_dir,),
+                         num_envs=envs, record=record, checkpoint_every=checkpoint_every, foxglove=bool(foxglove),
                          command=" ".join(["pfdrl", *sys.argv[1:]]), preset=preset)
     result = run_with_progress(spec, json_out)
     if json_out:
         print_json(result)
     else:
         _render(result)
+
+
+def _learner_parameters() -> list[inspect.Parameter]:
+    """One --flag per LearnerConfig field (the dataclass is the single parameter list)."""
+    from pfdrl_cli.learn.config import HELP, LearnerConfig
+
+    params = []
+    for f in dataclasses.fields(LearnerConfig):
+        kind = {"int": int, "float": float}.get(str(f.type), str)
+        default = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else f.default
+        opt = typer.Option(None, "--" + f.name.replace("_", "-"),
+                           help=f"{HELP[f.name]} [default: {default}, or the preset's]")
+        params.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=opt,
+                                        annotation=Optional[kind]))  # noqa: UP045 (typer reads it)
+    return params
+
+
+def _build_command() -> Any:
+    base = inspect.signature(_command)
+    params = [p for p in base.parameters.values() if p.kind != inspect.Parameter.VAR_KEYWORD]
+    params += _learner_parameters()
+
+    def command(**kwargs: Any) -> None:
+        base_names = {p.name for p in params if p.name in base.parameters}
+        _command(**{k: v for k, v in kwargs.items() if k in base_names},
+                 **{k: v for k, v in kwargs.items() if k not in base_names})
+
+    command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    command.__annotations__ = {p.name: p.annotation for p in params}
+    command.__doc__ = _command.__doc__
+    return command
+
+
+def _learner_error(msg: str, flags: dict[str, Any], config: Path | None) -> UsageError:
+    """Name the flag (--lr-actor) when a flag was bad, else the config file and its key."""
+    import re
+
+    m = re.search(r"learner option '?([a-z_]+)'?", msg)
+    key = m.group(1) if m else ""
+    if key in flags or config is None:
+        return UsageError(msg.replace(f"learner option {key}", "--" + key.replace("_", "-")))
+    return UsageError(f"--config {config}: [learner] {msg}")
+
+
+def _parse_flag(name: str, value: Any) -> Any:
+    if name == "hidden" and isinstance(value, str):
+        from pfdrl_cli.commands.common import parse_int_list
+
+        return tuple(parse_int_list(value, "--hidden"))
+    return value
+
+
+def _read_config(path: Path) -> dict[str, dict[str, Any]]:
+    from pfdrl_cli.config_file import read_config
+
+    return read_config(path)
+
+
+def _resolve_train_scenario(scenario: str | None, users: int | None, uavs: int | None, from_file: dict[str, Any],
+                            config: Path | None) -> Any:
+    if scenario is not None or not from_file:
+        return resolve_scenario(scenario, users, uavs)
+    from pfdrl_cli.sim.scenario import validate
+
+    raw = dict(from_file)
+    if users is not None:
+        raw["num_users"] = users
+    if uavs is not None:
+        raw["num_uavs"] = uavs
+    return validate(raw, f"{config} [scenario]")
 
 
 def _check_record(record: str) -> None:
@@ -208,6 +297,9 @@ def run_with_progress(spec: Any, quiet: bool) -> dict[str, Any]:
 
 def _fmt_alpha(alpha: list[float]) -> str:
     return "[" + " ".join(f"{a:.2f}" for a in alpha) + "]"
+
+
+command = _build_command()
 
 
 def _render(res: dict[str, Any]) -> None:

@@ -137,3 +137,32 @@ PRESETS: dict[str, dict[str, Any]] = {
     "smoke": {"buffer_size": 5_000, "batch_size": 32, "warmup_steps": 100, "update_every": 2,
               "updates_per_step": 1, "noise_decay_episodes": 40, "noise_std_start": 0.5},
 }
+
+
+# One line of help per knob, used to generate `pfdrl train` flags (--lr-actor ...) and the
+# commented config.toml, so the parameter list is written once: the dataclass above.
+HELP: dict[str, str] = {
+    "algo": "Algorithm: maddpg | f-maddpg | pf-maddpg | apf-maddpg.",
+    "lr_actor": "Adam step size of the actors (eq 11).",
+    "lr_critic": "Adam step size omega of the critics (eq 10).",
+    "gamma": "Discount factor gamma (eq 9), in [0, 1].",
+    "tau": "Soft target-update coefficient tau (eqs 12-13), in (0, 1].",
+    "batch_size": "Minibatch size k (eqs 9-11), transitions.",
+    "buffer_size": "Replay buffer capacity per run, transitions.",
+    "hidden": "Hidden layer widths of actors and critics, comma-separated (e.g. 64,64).",
+    "grad_clip": "Per-agent gradient-norm clip (0 disables).",
+    "actor_reg": "Weight of mean(pre-tanh actor output^2) in the actor loss (openai/maddpg).",
+    "noise_std_start": "Gaussian exploration noise std at episode 0 (action units).",
+    "noise_std_end": "Exploration noise std after the decay.",
+    "noise_decay_episodes": "Episodes of linear noise decay.",
+    "warmup_steps": "Env steps of uniform random actions before learning starts.",
+    "update_every": "Env steps between update rounds.",
+    "updates_per_step": "Gradient steps per update round.",
+    "aggregate_every": "Update rounds between federated aggregations (Algorithm 1: 1).",
+    "alpha": "PF-MADDPG mixing weight alpha (eqs 17-18) in [0, 1]; L:G = alpha:(1-alpha).",
+    "rho": "Aggregation weights rho_n (eqs 14-15): uniform | buffer.",
+    "personalize": "Where theta* goes: target (Algorithm 1: the target update) | eval (replaces the eval nets).",
+    "apf_lr": "APF-MADDPG step size eta of the learned alpha_n.",
+    "alpha_init": "APF-MADDPG initial alpha_n.",
+    "device": "Torch device: cpu | cuda[:K].",
+}

@@ -1,0 +1,92 @@
+"""Run configuration files: `config.toml` written into every run, read back by `--config`.
+
+Three tables: [train] (budget, seed, recording), [learner] (every LearnerConfig knob) and
+[scenario] (the full resolved scenario). `pfdrl train --config runs/<run>/config.toml --out new`
+reproduces that run exactly; flags override the file; unknown keys and bad values get the
+same one-line errors as the scenario loader, naming the key and the file.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from pfdrl_cli.errors import UsageError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+# [train] keys with their types; the defaults live in commands/train.py
+TRAIN_KEYS: dict[str, type] = {"episodes": int, "envs": int, "seed": int, "preset": str, "record": str,
+                               "checkpoint_every": int, "foxglove": bool}
+
+
+def _value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v) or math.isinf(v):
+            raise ValueError("non-finite value in a config")
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps(tables: dict[str, dict[str, Any]], header: str = "") -> str:
+    lines = [f"# {h}" for h in header.splitlines()] + ([""] if header else [])
+    for name, table in tables.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {_value(v)}" for k, v in table.items()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_config(path: Path, train: dict[str, Any], learner: dict[str, Any], scenario: dict[str, Any]) -> None:
+    header = ("pfdrl run configuration, fully resolved.\n"
+              f"Reproduce this run: pfdrl train --config {path} --out NEW_DIR")
+    text = dumps({"train": train, "learner": learner, "scenario": scenario}, header)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def read_config(path: Path) -> dict[str, dict[str, Any]]:
+    """Parse and check the table structure and [train] keys; [learner] and [scenario] are validated
+    by LearnerConfig and the scenario loader (callers add the file name to their errors)."""
+    if not path.exists():
+        raise UsageError(f"--config {path}: no such file")
+    if path.is_dir():
+        raise UsageError(f"--config {path}: is a directory, expected a .toml file")
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise UsageError(f"--config {path}: not a UTF-8 text file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UsageError(f"--config {path}: TOML syntax error: {e}") from None
+    unknown = set(raw) - {"train", "learner", "scenario"}
+    if unknown:
+        raise UsageError(f"--config {path}: unknown table [{sorted(unknown)[0]}] (allowed: train, learner, scenario)")
+    out: dict[str, dict[str, Any]] = {}
+    for name in ("train", "learner", "scenario"):
+        t = raw.get(name, {})
+        if not isinstance(t, dict):
+            raise UsageError(f"--config {path}: '{name}' must be a table")
+        out[name] = t
+    for k, v in out["train"].items():
+        if k not in TRAIN_KEYS:
+            raise UsageError(f"--config {path}: key 'train.{k}' is unknown (allowed: {', '.join(TRAIN_KEYS)})")
+        want = TRAIN_KEYS[k]
+        if (want is int and (isinstance(v, bool) or not isinstance(v, int))) or not isinstance(v, want):
+            raise UsageError(f"--config {path}: key 'train.{k}' must be {want.__name__} (got {v!r})")
+    return out
