@@ -1,0 +1,53 @@
+"""The smoke preset end to end, as a user's CI would run it: train -> evaluate -> replay --verify ->
+info -> export -> compare --from, asserting the JSON each command prints."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pfdrl_cli.analysis import load_run
+from pfdrl_cli.cli import main
+
+
+def _json(capsys, args: list[str]) -> dict:
+    code = main([*args, "--json"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    return json.loads(out)
+
+
+def test_smoke_pipeline(tmp_path: Path, capsys):
+    run = tmp_path / "run"
+    res = _json(capsys, ["train", "--scenario", "smoke", "--preset", "smoke", "--episodes", "6",
+                         "--checkpoint-every", "3", "--out", str(run)])
+    assert res["status"] == "finished" and res["episodes"] == 6 and res["last_checkpoint"] == "ep6"
+
+    ev = _json(capsys, ["evaluate", str(run), "--episodes", "3", "--out", str(tmp_path / "eval"),
+                        "--against", "random,hover,nearest"])
+    for key in ("mean_return", "avg_rate_bps", "per_uav_return", "energy_j", "violations", "episodes"):
+        assert key in ev
+    assert ev["episodes"] == 3 and len(ev["per_uav_return"]) == 2 and ev["checkpoint"] == "ep6"
+    assert set(ev["against"]) == {"random", "hover", "nearest"}
+
+    ver = _json(capsys, ["replay", str(run), "--verify"])
+    assert ver["ok"] and ver["verified"] == 6 and ver["failed"] == 0
+
+    info = _json(capsys, ["info", str(run)])
+    assert info["episodes"] == 6 and info["steps"] == 6 * 20 and info["checkpoints"] == ["ep3", "ep6"]
+    assert info["truncated"] is False and info["algo"] == "pf-maddpg" and info["seed"] == 0
+    assert info["topics"]["/pfdrl/step"] == 120 and info["topics"]["/pfdrl/episode"] == 6
+
+    exp = _json(capsys, ["export", str(run), "--out", str(tmp_path / "csv")])
+    assert {Path(p).name for p in exp["files"]} == {"slots.csv", "episodes.csv", "train.csv"}
+    assert len((tmp_path / "csv" / "slots.csv").read_text().splitlines()) == 1 + 6 * 20 * 2
+
+    # three lines of numpy, as docs/analysis.md shows
+    r = load_run(run)
+    assert r.slots("uav_xy").shape == (6, 20, 2, 2) and r.curve.shape == (6,)
+
+    cmp_out = tmp_path / "cmp"
+    _json(capsys, ["compare", "--scenario", "smoke", "--preset", "smoke", "--seeds", "1", "--episodes", "2",
+                   "--algos", "maddpg,pf-maddpg", "--out", str(cmp_out), "--no-figures", "--jobs", "1"])
+    rep = _json(capsys, ["compare", "--from", str(cmp_out), "--out", str(tmp_path / "rep"), "--no-figures"])
+    assert set(rep["scenarios"]["smoke"]["algorithms"]) == {"maddpg", "pf-maddpg"}
