@@ -1,0 +1,77 @@
+"""Batched runs against the same runs trained one by one, and the projected cost of the study.
+
+    python benchmarks/batch_bench.py [--runs 10] [--episodes 3] [--preset cpu]
+
+Trains R independent PF-MADDPG runs of paper-45 (the real training loop, `pfdrl_cli.training`,
+logging `--record summary`) twice in one process: as one batched learner (R x N stacked agents,
+R environments in one simulator batch) and one by one. Prints episodes/s of both and the ratio
+(target: batched >= 3x), then projects `pfdrl compare --users 30,45 --seeds 10` (3 algorithms
+x 10 seeds x 2 user counts at the default budget) on this machine with --jobs 2 from the
+measured per-episode cost, and reports the peak RSS against the replay buffers' bytes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from pfdrl_cli.learn import LearnerConfig
+from pfdrl_cli.sim import load_scenario
+from pfdrl_cli.training import TrainSpec, train
+
+
+def run(sc, cfg, seeds: list[int], episodes: int, root: Path) -> float:
+    dirs = tuple(root / f"s{s}-{len(seeds)}-{time.monotonic_ns()}" for s in seeds)
+    for d in dirs:
+        d.mkdir(parents=True)
+    spec = TrainSpec(scenario=sc, learner=cfg, episodes=episodes, seeds=tuple(seeds), run_dirs=dirs,
+                     record="summary", checkpoint_every=0)
+    t0 = time.perf_counter()
+    for _ in train(spec):
+        pass
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--episodes", type=int, default=3)
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    sc = load_scenario("paper-45")
+    # warm-up shortened so that every measured episode runs the full update cadence
+    cfg = LearnerConfig.from_preset(args.preset, warmup_steps=256, batch_size=256)
+    seeds = list(range(args.runs))
+    print(f"paper-45, preset {args.preset}, {args.runs} runs x {args.episodes} episodes, "
+          f"{args.threads} torch threads, load average {os.getloadavg()[0]:.2f}")
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        run(sc, cfg, [99], 1, root)  # warm-up: imports, allocator
+        batched = run(sc, cfg, seeds, args.episodes, root)
+        alone = sum(run(sc, cfg, [s], args.episodes, root) for s in seeds)
+    eps = args.runs * args.episodes
+    print(f"batched   : {batched:7.2f} s  {eps / batched:6.2f} episodes/s")
+    print(f"one by one: {alone:7.2f} s  {eps / alone:6.2f} episodes/s")
+    print(f"ratio     : {alone / batched:.2f}x (target >= 3x)")
+    per_ep = batched / eps
+    study_eps = 3 * 10 * 2 * 300
+    print(f"projected `pfdrl compare --users 30,45 --seeds 10` (default 300 episodes, 18,000 episodes): "
+          f"{study_eps * per_ep / 60:.1f} min in one process at this batch size "
+          f"(M=45 cost for all; 30 users is cheaper)")
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    S = sc.state_dim
+    buf_mb = args.runs * cfg.buffer_size * (2 * S + sc.num_uavs * 3 + 1) * 4 / 2**20
+    print(f"peak RSS {rss_mb:.0f} MB; replay buffers of the batched learner {buf_mb:.0f} MB; "
+          f"RSS - buffers = {rss_mb - buf_mb:.0f} MB (target <= 500 MB)")
+
+
+if __name__ == "__main__":
+    main()
