@@ -60,6 +60,16 @@ def _fail(message: str, code: int) -> int:
     return code
 
 
+def _os_error(e: OSError) -> str:
+    import errno
+
+    what = f"{e.filename}: " if e.filename else ""
+    why = e.strerror or str(e)
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        why += " (disk full)"
+    return f"{what}{why}".replace("\n", " ")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns (and exits with) the process exit code."""
     global _DEBUG
@@ -88,6 +98,10 @@ def main(argv: list[str] | None = None) -> int:
         code = _fail("interrupted", 130)
     except BrokenPipeError:
         code = 0
+    except OSError as e:  # disk full, permission, I/O error: a runtime failure naming the file
+        if _DEBUG:
+            traceback.print_exc()
+        code = _fail(_os_error(e), 1)
     except Exception as e:  # a bug, not a user mistake: still one line unless --debug
         if _DEBUG:
             traceback.print_exc()

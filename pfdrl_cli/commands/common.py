@@ -4,33 +4,23 @@ from __future__ import annotations
 
 import json
 import sys
+import time
+from pathlib import Path
 from typing import Any
 
-import numpy as np
 from rich.console import Console
 
 from pfdrl_cli.errors import UsageError
+from pfdrl_cli.jsonutil import json_default
 
 # Results on stdout, progress and tables for humans on stderr when --json is given.
 stdout = Console()
 stderr = Console(stderr=True)
 
 
-def _default(o: Any) -> Any:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.bool_):
-        return bool(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 def print_json(obj: Any) -> None:
     """Machine-readable output: exactly one JSON document on stdout, nothing else."""
-    sys.stdout.write(json.dumps(obj, default=_default, indent=2) + "\n")
+    sys.stdout.write(json.dumps(obj, default=json_default, indent=2) + "\n")
     sys.stdout.flush()
 
 
@@ -71,3 +61,26 @@ def check_range(value: float | int, option: str, lo: float | None = None, hi: fl
         raise UsageError(f"{option} must be >= {lo} (got {value})")
     if hi is not None and value > hi:
         raise UsageError(f"{option} must be <= {hi} (got {value})")
+
+
+def default_run_dir(label: str, algo: str, seed: int) -> Path:
+    """runs/<scenario>-<algo>-s<seed>-<UTC timestamp> (DESIGN.md section 1)."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    return Path("runs") / f"{label}-{algo}-s{seed}-{stamp}"
+
+
+def prepare_run_dir(out: Path, resume: bool = False, option: str = "--out") -> Path:
+    """Refuse a file, or a directory that already holds a run (unless resuming); create it."""
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{option} {out}: is a file, expected a run directory")
+    holds_run = out.is_dir() and any(out.glob("run*.mcap"))
+    if holds_run and not resume:
+        raise UsageError(f"{option} {out}: already holds a run (use --resume {out} to continue a training, "
+                         "or another --out)")
+    if resume and not holds_run:
+        raise UsageError(f"{option} {out}: no run here (no run.mcap)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"{option} {out}: cannot create ({e.strerror or e})") from None
+    return out

@@ -17,7 +17,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from pfdrl_cli.commands.common import check_range, print_json, stderr, stdout
+from pfdrl_cli.commands.common import check_range, default_run_dir, prepare_run_dir, print_json, stderr, stdout
 from pfdrl_cli.errors import UsageError
 
 POLICY_NAMES = ("random", "hover", "nearest")
@@ -178,24 +178,6 @@ def resolve_scenario(scenario: str | None, users: int | None) -> Any:
         check_range(users, "--users", lo=1)
     name = scenario if scenario is not None else ("paper-45" if users == 45 else "paper-30")
     return load_scenario(name, num_users=users)
-
-
-def default_run_dir(label: str, algo: str, seed: int) -> Path:
-    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    return Path("runs") / f"{label}-{algo}-s{seed}-{stamp}"
-
-
-def prepare_run_dir(out: Path) -> Path:
-    """Create the run directory; refuse a file or a directory that already holds a run."""
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out}: is a file, expected a run directory")
-    if (out / "run.mcap").exists():
-        raise UsageError(f"--out {out}: already holds a run (run.mcap); choose another directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UsageError(f"--out {out}: cannot create ({e.strerror or e})") from None
-    return out
 
 
 def evaluate_baseline(

@@ -11,36 +11,17 @@ import dataclasses
 import inspect
 import signal
 import sys
-import time
 from pathlib import Path
 from typing import Any, Optional
 
 import typer
 
-from pfdrl_cli.commands.common import print_json, stderr, stdout
+from pfdrl_cli.commands.common import default_run_dir, prepare_run_dir, print_json, stderr, stdout
 from pfdrl_cli.errors import UsageError
 
 ALGOS = ("maddpg", "f-maddpg", "pf-maddpg", "apf-maddpg")
 PRESETS = ("cpu", "paper", "smoke")
 DEFAULT_EPISODES = 300
-
-
-def default_run_dir(scenario: str, algo: str, seed: int) -> Path:
-    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    return Path("runs") / f"{scenario}-{algo}-s{seed}-{stamp}"
-
-
-def prepare_out_dir(out: Path, resume: bool, option: str = "--out") -> Path:
-    """Refuse a file, or a directory that already holds a run (unless resuming); create it."""
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"{option} {out}: is a file, expected a run directory")
-    holds_run = out.is_dir() and any(out.glob("run*.mcap"))
-    if holds_run and not resume:
-        raise UsageError(f"{option} {out}: already holds a run (use --resume {out} to continue it, or another --out)")
-    if resume and not holds_run:
-        raise UsageError(f"--resume {out}: no run here (no run.mcap)")
-    out.mkdir(parents=True, exist_ok=True)
-    return out
 
 
 def resolve_scenario(scenario: str | None, users: int | None, uavs: int | None, heterogeneity: float | None = None):
@@ -117,7 +98,7 @@ def _command(
             cfg = LearnerConfig.from_preset(preset, **{**file["learner"], **flags})
         except UsageError as e:
             raise _learner_error(str(e), flags, config) from None
-        run_dir = prepare_out_dir(out or default_run_dir(sc.name, cfg.algo, seed), resume=False)
+        run_dir = prepare_run_dir(out or default_run_dir(sc.name, cfg.algo, seed), resume=False)
         from pfdrl_cli.config_file import write_config
         from pfdrl_cli.training import TrainSpec
 
@@ -233,7 +214,7 @@ def _resume_spec(run_dir: Path, episodes: int | None, record: str, device: str):
     from pfdrl_cli.record import open_log
     from pfdrl_cli.training import TrainSpec
 
-    prepare_out_dir(run_dir, resume=True, option="--resume")
+    prepare_run_dir(run_dir, resume=True, option="--resume")
     log = open_log(run_dir)
     meta = log.metadata
     config = meta["config"]

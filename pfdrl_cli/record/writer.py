@@ -13,13 +13,15 @@ PFDRL_DETERMINISTIC_WALLCLOCK=1 (or `deterministic_wallclock=True`) those are ze
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
 import re
 import struct
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import IO, Any
@@ -29,6 +31,7 @@ from mcap.writer import CompressionType, Writer
 
 from pfdrl_cli import __version__
 from pfdrl_cli.errors import RunFailure, UsageError
+from pfdrl_cli.jsonutil import json_default
 from pfdrl_cli.record import foxglove as fox
 from pfdrl_cli.record import schema as S
 from pfdrl_cli.record.wire import encode_steps
@@ -75,7 +78,7 @@ def write_summary(run_dir: str | Path, data: Mapping[str, Any]) -> Path:
     d.mkdir(parents=True, exist_ok=True)
     target = d / "summary.json"
     tmp = d / f".summary.json.{os.getpid()}.tmp"
-    text = json.dumps(dict(data), indent=2, sort_keys=True, default=_json_default) + "\n"
+    text = json.dumps(dict(data), indent=2, sort_keys=True, default=json_default) + "\n"
     try:
         with open(tmp, "w", encoding="utf-8") as f:
             f.write(text)
@@ -88,23 +91,9 @@ def write_summary(run_dir: str | Path, data: Mapping[str, Any]) -> Path:
     return target
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.bool_):
-        return bool(o)
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 def config_json(config: Mapping[str, Any]) -> str:
     """Canonical JSON of a config (sorted keys) so equal configs give equal bytes."""
-    return json.dumps(dict(config), sort_keys=True, separators=(",", ":"), default=_json_default)
+    return json.dumps(dict(config), sort_keys=True, separators=(",", ":"), default=json_default)
 
 
 def parse_record_mode(record: str) -> int | None:
@@ -286,6 +275,22 @@ class RunWriter:
             raise UsageError(f"{p}: already exists (a run segment is never overwritten)") from None
         except OSError as e:
             raise RunFailure(f"cannot create {p}: {e.strerror or e}") from None
+        self._failed = False
+        self._flushed_episodes = 0  # episodes on disk at the last successful flush
+        try:
+            with self._io():
+                self._start(config, command)
+        except BaseException:
+            # nothing of the run is in the file yet: remove it so the same --out can be used again
+            with contextlib.suppress(OSError):
+                self._file.close()
+            with contextlib.suppress(OSError):
+                p.unlink()
+            raise
+
+    def _start(self, config: Mapping[str, Any], command: str) -> None:
+        """Header, schemas, channels and the pfdrl.run metadata, flushed (so a crash leaves a pfdrl log)."""
+        p, scenario, algo, record = self.path, self.scenario, self.algo, self.record
         self._classes = S.message_classes()
         self._w = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         self._w.start(profile="", library=f"pfdrl/{__version__}")
@@ -331,26 +336,57 @@ class RunWriter:
     def __enter__(self) -> RunWriter:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        if exc_type is None:
+            self.close()
+            return
+        with contextlib.suppress(Exception):  # never mask the error that is already propagating
+            self.close()
 
     def close(self) -> None:
+        """Write the summary section and footer. After a write error the file is only closed:
+        it then ends at its last successful flush plus whatever part of a record reached the disk,
+        which the reader treats as a cut (everything flushed before stays readable)."""
         if self._closed:
             return
         self._closed = True
+        if self._failed:
+            with contextlib.suppress(OSError):
+                self._file.close()
+            return
         try:
-            self._w.finish()
-            self._file.flush()
-            if self._fsync:
-                os.fsync(self._file.fileno())
+            with self._io():
+                self._w.finish()
+                self._file.flush()
+                if self._fsync:
+                    os.fsync(self._file.fileno())
         finally:
-            self._file.close()
+            with contextlib.suppress(OSError):
+                self._file.close()
 
     def flush(self) -> None:
         """Finish the open chunk and push the file to the OS (and disk, with fsync)."""
-        self._w.flush()
-        if self._fsync:
-            os.fsync(self._file.fileno())
+        with self._io():
+            self._w.flush()
+            if self._fsync:
+                os.fsync(self._file.fileno())
+
+    @contextlib.contextmanager
+    def _io(self) -> Iterator[None]:
+        """Turn a write error (disk full, I/O error) into one clear RunFailure; later writes refuse."""
+        if self._failed:
+            raise RunFailure(f"cannot write {self.path}: logging stopped after an earlier write error")
+        try:
+            yield
+        except OSError as e:
+            self._failed = True
+            why = e.strerror or str(e)
+            if e.errno in (errno.ENOSPC, errno.EDQUOT):
+                why += " (disk full)"
+            raise RunFailure(
+                f"cannot write {self.path}: {why}; logging stopped, the log stays readable up to its last "
+                f"flush ({self._flushed_episodes} episode(s))"
+            ) from None
 
     # -- helpers --
     def _now_ns(self) -> int:
@@ -359,7 +395,8 @@ class RunWriter:
     def _add(self, channel: int, log_time: int, data: bytes, publish_time: int) -> None:
         seq = self._seq.get(channel, 0)
         self._seq[channel] = seq + 1
-        self._w.add_message(channel, log_time, data, publish_time, seq)
+        with self._io():
+            self._w.add_message(channel, log_time, data, publish_time, seq)
         self._last_log_time = max(self._last_log_time, log_time)
 
     def slot_log_time(self, episode: int, t: int) -> int:
@@ -473,6 +510,7 @@ class RunWriter:
                 }
             )
         self.flush()
+        self._flushed_episodes += len(summaries)
         return summaries
 
     def write_train(
@@ -512,14 +550,15 @@ class RunWriter:
             raise TypeError(f"checkpoint meta must map str to str (bad key {bad[0]!r})")
         data = _canonical_safetensors(save(arrays, metadata=dict(meta)))
         full = f"{S.CHECKPOINT_PREFIX}{name}{S.CHECKPOINT_SUFFIX}"
-        self._w.flush()  # messages before the attachment stay before it in the file
-        self._w.add_attachment(
-            create_time=self._now_ns(),
-            log_time=self._last_log_time,
-            name=full,
-            media_type=S.SAFETENSORS_MEDIA_TYPE,
-            data=data,
-        )
+        with self._io():
+            self._w.flush()  # messages before the attachment stay before it in the file
+            self._w.add_attachment(
+                create_time=self._now_ns(),
+                log_time=self._last_log_time,
+                name=full,
+                media_type=S.SAFETENSORS_MEDIA_TYPE,
+                data=data,
+            )
         self.flush()
         self.checkpoints.append(full)
         return full
