@@ -37,9 +37,14 @@ def clip_unit_disc(action: np.ndarray) -> np.ndarray:
 
 def squared_distance(uav_xy: np.ndarray, user_xy: np.ndarray) -> np.ndarray:
     """Eq 1 squared: d^2_{m,n} [E, M, N] from uav_xy [E, N, 2] and user_xy [E, M, 2]."""
-    dx = user_xy[:, :, None, 0] - uav_xy[:, None, :, 0]
-    dy = user_xy[:, :, None, 1] - uav_xy[:, None, :, 1]
-    return dx * dx + dy * dy
+    ux, uy = np.ascontiguousarray(user_xy[..., 0]), np.ascontiguousarray(user_xy[..., 1])
+    vx, vy = np.ascontiguousarray(uav_xy[..., 0]), np.ascontiguousarray(uav_xy[..., 1])
+    dx = ux[:, :, None] - vx[:, None, :]  # contiguous operands: ~2x faster than strided views
+    dy = uy[:, :, None] - vy[:, None, :]
+    dx *= dx
+    dy *= dy
+    dx += dy
+    return dx
 
 
 def horizontal_distance(uav_xy: np.ndarray, user_xy: np.ndarray) -> np.ndarray:
