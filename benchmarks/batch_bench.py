@@ -44,14 +44,15 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="cpu | cuda (the learner's device)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     sc = load_scenario("paper-45")
     # warm-up shortened so that every measured episode runs the full update cadence
-    cfg = LearnerConfig.from_preset(args.preset, warmup_steps=256, batch_size=256)
+    cfg = LearnerConfig.from_preset(args.preset, warmup_steps=256, batch_size=256, device=args.device)
     seeds = list(range(args.runs))
     print(f"paper-45, preset {args.preset}, {args.runs} runs x {args.episodes} episodes, "
-          f"{args.threads} torch threads, load average {os.getloadavg()[0]:.2f}")
+          f"{args.threads} torch threads, device {args.device}, load average {os.getloadavg()[0]:.2f}")
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         run(sc, cfg, [99], 1, root)  # warm-up: imports, allocator

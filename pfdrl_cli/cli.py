@@ -48,10 +48,19 @@ def _root(
     _DEBUG = debug or _DEBUG
 
 
+_REGISTERED = False
+
+
 def _register() -> None:
+    """Add the commands once: `main` may be called many times in one process (tests, notebooks),
+    and registering again would grow the app by seven commands per call."""
+    global _REGISTERED
+    if _REGISTERED:
+        return
     from pfdrl_cli.commands import register_all
 
     register_all(app)
+    _REGISTERED = True
 
 
 def _fail(message: str, code: int) -> int:
@@ -76,6 +85,9 @@ def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     _DEBUG = "--debug" in args or os.environ.get("PFDRL_DEBUG") == "1"
     _register()
+    from pfdrl_cli.commands import common
+
+    common.INVOCATION = args
     try:
         app(args=args, prog_name="pfdrl", standalone_mode=False)
         code = 0

@@ -115,11 +115,15 @@ class RunLock:
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise RunFailure(f"cannot write {path}: {e.strerror or e}; the previous checkpoint stays usable") from None
 
 
 class _Run:
@@ -276,6 +280,7 @@ def _checkpoint(learner: Any, runs: list[_Run], writers: list[Any], env_steps: i
     from safetensors.torch import save
 
     from pfdrl_cli.record import write_summary
+    from pfdrl_cli.record.writer import canonical_safetensors
 
     full = learner.state_dict(include_buffer=True)
     name = f"ep{runs[0].episodes_done}"
@@ -290,7 +295,8 @@ def _checkpoint(learner: Any, runs: list[_Run], writers: list[Any], env_steps: i
             "episodes_spawned": str(r.episodes_done),
         }
         tensors = _single_run(dict(full), r, learner)
-        _atomic_write_bytes(r.run_dir / RESUME_FILE, save({k: v.contiguous() for k, v in tensors.items()}, resume_meta))
+        data = canonical_safetensors(save({k: v.contiguous() for k, v in tensors.items()}, resume_meta))
+        _atomic_write_bytes(r.run_dir / RESUME_FILE, data)
         r.last_checkpoint = name
         write_summary(r.run_dir, _summary(r, spec, "running", wall_s))
     return name

@@ -13,6 +13,12 @@ from rich.console import Console
 from pfdrl_cli.errors import UsageError
 from pfdrl_cli.jsonutil import json_default
 
+# The argument list `cli.main` was called with (set there; tests call main in-process).
+INVOCATION: list[str] = []
+# Options whose value is where this run lives: not part of what the run is, so not logged
+# (two runs that differ only in --out must give byte-identical logs).
+_RUN_LOCATION_OPTIONS = ("--out", "--resume")
+
 # Results on stdout, progress and tables for humans on stderr when --json is given.
 stdout = Console()
 stderr = Console(stderr=True)
@@ -84,3 +90,19 @@ def prepare_run_dir(out: Path, resume: bool = False, option: str = "--out") -> P
     except OSError as e:
         raise UsageError(f"{option} {out}: cannot create ({e.strerror or e})") from None
     return out
+
+
+def invocation() -> str:
+    """The command line as logged in `pfdrl.run`: `pfdrl ...` without --out / --resume values."""
+    out, skip = ["pfdrl"], False
+    for a in INVOCATION:
+        if skip:
+            skip = False
+            continue
+        if a in _RUN_LOCATION_OPTIONS:
+            skip = True
+            continue
+        if a.split("=", 1)[0] in _RUN_LOCATION_OPTIONS or a in ("--json", "--debug"):
+            continue
+        out.append(a)
+    return " ".join(out)

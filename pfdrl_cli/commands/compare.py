@@ -10,14 +10,21 @@ Re-running the same command skips finished runs and resumes interrupted ones. Th
 from __future__ import annotations
 
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import typer
 
-from pfdrl_cli.commands.common import check_range, parse_float_list, parse_int_list, print_json, stderr, stdout
+from pfdrl_cli.commands.common import (
+    check_range,
+    invocation,
+    parse_float_list,
+    parse_int_list,
+    print_json,
+    stderr,
+    stdout,
+)
 from pfdrl_cli.errors import RunFailure, UsageError
 
 ALGOS = ("maddpg", "f-maddpg", "pf-maddpg", "apf-maddpg")
@@ -62,7 +69,7 @@ def command(
         raise UsageError(f"--backend: '{backend}' is not local or ray")
     if batch_runs not in ("auto", "off"):
         raise UsageError(f"--batch-runs: '{batch_runs}' is not auto or off")
-    command_line = " ".join(["pfdrl", *sys.argv[1:]])
+    command_line = invocation()
     t0 = time.perf_counter()
     failed: list[dict[str, Any]] = []
     if from_dirs:
@@ -87,8 +94,9 @@ def command(
         check_range(checkpoint_every, "--checkpoint-every", 0)
         if episodes % envs:
             raise UsageError(f"--episodes ({episodes}) must be a multiple of --envs ({envs})")
+        if jobs is not None:
+            check_range(jobs, "--jobs", 1)
         jobs = jobs or os.cpu_count() or 1
-        check_range(jobs, "--jobs", 1)
         alpha_list = parse_float_list(alphas, "--alphas", 0.0, 1.0) if alphas else None
         het_list: list[float | None] = (list(parse_float_list(heterogeneity, "--heterogeneity", 0.0, 1.0))
                                         if heterogeneity else [None])

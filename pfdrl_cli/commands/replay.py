@@ -22,7 +22,7 @@ from rich.live import Live
 from rich.text import Text
 
 from pfdrl_cli.commands.common import check_range, print_json, stderr, stdout
-from pfdrl_cli.errors import DataError, RunFailure, UsageError
+from pfdrl_cli.errors import DataError, PfdrlError, RunFailure, UsageError
 
 NO_ARGS_IS_HELP = True
 COLORS = ["blue", "dark_orange", "green", "red", "magenta", "yellow", "cyan", "bright_white"]
@@ -50,18 +50,30 @@ def command(
     check_range(speed, "--speed", lo=0.01)
     if export is not None and export not in ("png", "csv"):
         raise UsageError(f"--export must be png or csv (got {export!r})")
+    if export is not None and out is not None:
+        _check_export_target(out)
     log = open_log(log_path)
+    note = f"{log_path} was cut short; using the {len(log.episodes())} complete episodes"
+    try:
+        _run(log, log_path, episode, verify, speed, no_animate, export, out, json_out)
+    except PfdrlError as e:
+        if not log.truncated:
+            raise
+        # one line on stderr: the error, with the reason it may have happened
+        raise type(e)(f"{e} (note: {note})") from None
     if log.truncated:
-        stderr.print(
-            f"note: {log_path} was cut short; using the {len(log.episodes())} complete episodes",
-            soft_wrap=True,
-        )
+        stderr.print(f"note: {note}", soft_wrap=True, markup=False)
+
+
+def _run(log: Any, log_path: Path, episode: int | None, verify: bool, speed: float, no_animate: bool,
+         export: str | None, out: Path | None, json_out: bool) -> None:
     if verify:
         _verify(log, log_path, episode, json_out)
         return
     k = _pick_episode(log, episode)
     if export is not None:
         target = out if out is not None else Path(f"{_stem(log_path)}-ep{k}.{export}")
+        _check_export_target(target, log)
         (_export_png if export == "png" else _export_csv)(log, k, target)
         if json_out:
             print_json({"episode": k, "export": export, "path": str(target)})
@@ -69,6 +81,22 @@ def command(
             stdout.print(f"wrote {target}", soft_wrap=True, markup=False)
         return
     _play(log, k, speed, animate=not no_animate and stdout.is_terminal)
+
+
+def _check_export_target(target: Path, log: Any = None) -> None:
+    """An export never replaces a directory, a log segment or any other MCAP file (a user's work)."""
+    if target.is_dir():
+        raise UsageError(f"--out {target}: is a directory, expected a file path")
+    if log is not None and any(target.resolve() == seg.resolve() for seg in log.segments):
+        raise UsageError(f"--out {target}: is the log being replayed; choose another file")
+    if target.is_file():
+        try:
+            with open(target, "rb") as f:
+                head = f.read(8)
+        except OSError:
+            return
+        if head == b"\x89MCAP0\r\n":
+            raise UsageError(f"--out {target}: is an MCAP log; refusing to overwrite it")
 
 
 def _stem(p: Path) -> str:

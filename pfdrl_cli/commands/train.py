@@ -10,13 +10,12 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import signal
-import sys
 from pathlib import Path
 from typing import Any, Optional
 
 import typer
 
-from pfdrl_cli.commands.common import default_run_dir, prepare_run_dir, print_json, stderr, stdout
+from pfdrl_cli.commands.common import default_run_dir, invocation, prepare_run_dir, print_json, stderr, stdout
 from pfdrl_cli.errors import UsageError
 
 ALGOS = ("maddpg", "f-maddpg", "pf-maddpg", "apf-maddpg")
@@ -109,7 +108,7 @@ def _command(
                      cfg.to_dict(), sc.to_dict())
         spec = TrainSpec(scenario=sc, learner=cfg, episodes=n_episodes, seeds=(seed,), run_dirs=(run_dir,),
                          num_envs=envs, record=record, checkpoint_every=checkpoint_every, foxglove=bool(foxglove),
-                         command=" ".join(["pfdrl", *sys.argv[1:]]), preset=preset)
+                         command=invocation(), preset=preset)
     result = run_with_progress(spec, json_out)
     if json_out:
         print_json(result)
@@ -224,7 +223,7 @@ def _resume_spec(run_dir: Path, episodes: int | None, record: str, device: str):
     return TrainSpec(scenario=log.scenario, learner=learner, episodes=total, seeds=(int(meta["seed"]),),
                      run_dirs=(run_dir,), num_envs=int(train_cfg["num_envs"]), record=record,
                      checkpoint_every=int(train_cfg["checkpoint_every"]), foxglove=bool(train_cfg["foxglove"]),
-                     command=" ".join(["pfdrl", *sys.argv[1:]]), preset=str(train_cfg["preset"]), resume=True)
+                     command=invocation(), preset=str(train_cfg["preset"]), resume=True)
 
 
 def run_with_progress(spec: Any, quiet: bool) -> dict[str, Any]:

@@ -10,6 +10,7 @@ here ever unpickles.
 from __future__ import annotations
 
 import json
+import os
 import struct
 import zlib
 from collections import Counter
@@ -19,8 +20,8 @@ from typing import IO, Any
 
 import numpy as np
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap_protobuf.decoder import DecoderFactory
 
 from pfdrl_cli.errors import DataError, PfdrlError, UsageError
@@ -42,18 +43,78 @@ REQUIRED_METADATA = (
 )
 
 
+# A chunk may not claim more than this uncompressed (pfdrl writes ~4 MiB chunks), nor more than
+# _CHUNK_MAX_RATIO times its compressed size: a crafted "zstd bomb" is refused before it is inflated.
+_CHUNK_MAX_BYTES = 256 * 1024 * 1024
+_CHUNK_MAX_RATIO = 200
+
+
 class _StrictStream:
     """A file wrapper whose short read means end of data: a record cut by a crash is never
-    half-parsed (mcap's reader only notices a read that returns nothing at all)."""
+    half-parsed (mcap's reader only notices a read that returns nothing at all). It also keeps
+    the raw bytes read since `mark()`, so a top-level record's own CRC can be checked."""
 
     def __init__(self, f: IO[bytes]) -> None:
         self._f = f
+        self._reads: list[bytes] = []
 
     def read(self, n: int = -1) -> bytes:
         data = self._f.read(n)
         if n is not None and n >= 0 and len(data) < n:
             raise EndOfFile()
+        self._reads.append(data)
         return data
+
+    def mark(self) -> None:
+        self._reads = []
+
+    def since_mark(self) -> bytes:
+        return b"".join(self._reads)
+
+
+class _CorruptRecord(McapError):
+    pass
+
+
+def _check_attachment_crc(rec: Attachment, raw: bytes) -> None:
+    """MCAP attachments carry a CRC32 of their fields that mcap's reader skips; check it, so a
+    flipped bit inside a checkpoint is refused rather than loaded as slightly different weights."""
+    name, media = rec.name.encode("utf-8"), rec.media_type.encode("utf-8")
+    n = 8 + 8 + 4 + len(name) + 4 + len(media) + 8 + len(rec.data)
+    body = raw[9:]  # after opcode (1) and record length (8)
+    if len(body) < n + 4:
+        raise _CorruptRecord(f"attachment {rec.name!r} is cut short")
+    (stored,) = struct.unpack("<I", body[n : n + 4])
+    if stored != 0 and stored != zlib.crc32(body[:n]):
+        raise _CorruptRecord(f"attachment {rec.name!r} fails its CRC check")
+
+
+def _iter_records(f: IO[bytes], size: int, *, expand_chunks: bool = True) -> Any:
+    """Every record of an MCAP file in file order, chunks expanded (bounded decompression, CRCs
+    checked), attachment CRCs checked. Raises EndOfFile at a cut and McapError (or a zstd / zlib
+    / unicode error) at corrupt data; records before either have already been yielded."""
+    stream = _StrictStream(f)
+    reader = StreamReader(
+        stream,  # type: ignore[arg-type]
+        emit_chunks=True,
+        validate_crcs=True,
+        record_size_limit=max(size, 1),
+    )
+    for rec in reader.records:
+        if isinstance(rec, Attachment):
+            _check_attachment_crc(rec, stream.since_mark())
+        stream.mark()
+        if isinstance(rec, Chunk):
+            if not expand_chunks:
+                continue
+            limit = min(_CHUNK_MAX_BYTES, _CHUNK_MAX_RATIO * len(rec.data) + 1024 * 1024)
+            if rec.compression not in ("", "zstd"):
+                raise _CorruptRecord(f"chunk compression {rec.compression!r} is not one pfdrl writes")
+            if rec.uncompressed_size > limit:
+                raise _CorruptRecord(f"chunk claims {rec.uncompressed_size} bytes uncompressed (limit {limit})")
+            yield from breakup_chunk(rec, validate_crc=True)
+        else:
+            yield rec
 
 
 @dataclass
@@ -63,6 +124,7 @@ class _AttachmentRef:
     log_time: int
     media_type: str
     size: int
+    ordinal: int = 0  # which attachment record of the segment (0-based): re-reading picks this copy
 
 
 @dataclass
@@ -282,6 +344,8 @@ def _check_metadata(md: dict[str, str], where: str) -> tuple[dict[str, Any], Sce
         scen = json.loads(md["scenario"])
     except ValueError as e:
         raise DataError(f"{where}: pfdrl.run metadata holds invalid JSON ({e})") from None
+    except RecursionError:
+        raise DataError(f"{where}: pfdrl.run metadata holds invalid JSON (nested too deeply)") from None
     if not isinstance(out["config"], dict):
         raise DataError(f"{where}: pfdrl.run 'config' is not a JSON object")
     try:
@@ -310,7 +374,6 @@ def _scan_segment(path: Path, seg: _Segment, log: dict[str, Any]) -> None:
         if head != MAGIC:
             raise DataError(f"{path}: not an MCAP file (bad magic bytes)")
         f.seek(0)
-        reader = StreamReader(_StrictStream(f), validate_crcs=True, record_size_limit=max(size, 1))  # type: ignore[arg-type]
         schemas: dict[int, Schema] = {}
         channels: dict[int, Channel] = {}
         decoders: dict[int, Any] = {}
@@ -321,7 +384,8 @@ def _scan_segment(path: Path, seg: _Segment, log: dict[str, Any]) -> None:
         # --resume re-runs an episode) replaces an earlier partial copy cleanly
         pending: dict[int, list[bytes]] = {}
         try:
-            for rec in reader.records:
+            n_attachments = 0
+            for rec in _iter_records(f, size):
                 if isinstance(rec, Schema):
                     schemas[rec.id] = rec
                 elif isinstance(rec, Channel):
@@ -364,10 +428,11 @@ def _scan_segment(path: Path, seg: _Segment, log: dict[str, Any]) -> None:
                             "comm_bytes": int(m.comm_bytes),
                         }
                 elif isinstance(rec, Attachment):
+                    n_attachments += 1
                     if rec.name.startswith(S.CHECKPOINT_PREFIX) and rec.name.endswith(S.CHECKPOINT_SUFFIX):
                         log["attachments"].pop(rec.name, None)  # a re-written name moves to the end
                         log["attachments"][rec.name] = _AttachmentRef(
-                            rec.name, path, rec.log_time, rec.media_type, len(rec.data)
+                            rec.name, path, rec.log_time, rec.media_type, len(rec.data), n_attachments - 1
                         )
                 elif isinstance(rec, Footer):
                     seg.footer = True
@@ -391,18 +456,29 @@ def _scan_segment(path: Path, seg: _Segment, log: dict[str, Any]) -> None:
 
 
 def _read_attachment(ref: _AttachmentRef) -> bytes:
-    """Re-scan the segment for one attachment (attachments are not kept in memory)."""
-    with open(ref.segment, "rb") as f:
-        reader = StreamReader(_StrictStream(f), emit_chunks=True)  # type: ignore[arg-type]
-        found = None
-        try:
-            for rec in reader.records:
-                if isinstance(rec, Attachment) and rec.name == ref.name:
-                    found = rec.data  # keep scanning: the last copy of a name wins, as in the index
-        except (EndOfFile, struct.error, McapError):
-            pass
+    """Re-scan the segment for one attachment (attachments are not kept in memory): the same copy
+    the first scan found (by its position among the attachments), CRC-checked again."""
+    found = None
+    why = "it is no longer in the file"
+    try:
+        with open(ref.segment, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            i = 0
+            for rec in _iter_records(f, size, expand_chunks=False):
+                if isinstance(rec, Attachment):
+                    if i == ref.ordinal:
+                        if rec.name == ref.name and len(rec.data) == ref.size:
+                            found = rec.data
+                        else:
+                            why = "the file changed since it was opened"
+                        break
+                    i += 1
+    except OSError as e:
+        why = e.strerror or str(e)
+    except Exception as e:  # a cut or corrupt record before it: the file changed under us
+        why = f"{type(e).__name__}: {e}"
     if found is None:
-        raise DataError(f"{ref.segment}: attachment {ref.name} could not be read back")
+        raise DataError(f"{ref.segment}: attachment {ref.name} could not be read back ({why})")
     return found
 
 
@@ -440,6 +516,9 @@ def open_log(path: str | Path) -> RunLog:
             st.truncated, st.problem = True, f"unreadable segment skipped ({e})"
         seg_states.append(st)
     if log["metadata"] is None:
+        first = seg_states[0]
+        if first.truncated and not first.footer and first.problem.startswith("corrupt"):
+            raise DataError(f"{segs[0]}: unreadable before its pfdrl.run metadata ({first.problem})")
         raise DataError(f"{segs[0]}: an MCAP file but not a pfdrl log (no pfdrl.run metadata)")
     problems = [f"{st.path}: {st.problem}" for st in seg_states if st.problem]
     return RunLog(

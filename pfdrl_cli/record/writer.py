@@ -129,7 +129,7 @@ def _torch_version() -> str:
         return "none"
 
 
-def _canonical_safetensors(data: bytes) -> bytes:
+def canonical_safetensors(data: bytes) -> bytes:
     """Re-emit a safetensors header with sorted keys: the library writes `__metadata__` in hash
     order, which would make two identical runs' files differ. Tensor bytes are untouched (their
     offsets are relative to the end of the header); the header is space-padded to 8 bytes as
@@ -548,7 +548,7 @@ class RunWriter:
         bad = [k for k, v in meta.items() if not isinstance(k, str) or not isinstance(v, str)]
         if bad:
             raise TypeError(f"checkpoint meta must map str to str (bad key {bad[0]!r})")
-        data = _canonical_safetensors(save(arrays, metadata=dict(meta)))
+        data = canonical_safetensors(save(arrays, metadata=dict(meta)))
         full = f"{S.CHECKPOINT_PREFIX}{name}{S.CHECKPOINT_SUFFIX}"
         with self._io():
             self._w.flush()  # messages before the attachment stay before it in the file
