@@ -42,6 +42,12 @@ def test_smoke_pipeline(tmp_path: Path, capsys):
     assert {Path(p).name for p in exp["files"]} == {"slots.csv", "episodes.csv", "train.csv"}
     assert len((tmp_path / "csv" / "slots.csv").read_text().splitlines()) == 1 + 6 * 20 * 2
 
+    pq = __import__("pytest").importorskip("pyarrow.parquet")
+    exp = _json(capsys, ["export", str(run), "--format", "parquet", "--out", str(tmp_path / "pq")])
+    slots = pq.read_table(tmp_path / "pq" / "slots.parquet")
+    assert slots.num_rows == 6 * 20 * 2 and {"episode", "t", "uav", "x_m", "rate_bps"} <= set(slots.column_names)
+    assert pq.read_table(tmp_path / "pq" / "episodes.parquet").num_rows == 6 * 2
+
     # three lines of numpy, as docs/analysis.md shows
     r = load_run(run)
     assert r.slots("uav_xy").shape == (6, 20, 2, 2) and r.curve.shape == (6,)
