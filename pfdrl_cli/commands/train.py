@@ -3,6 +3,9 @@
 The run directory (--out, default runs/<scenario>-<algo>-s<seed>-<UTC time>) gets run.mcap (every
 episode, /pfdrl/train metrics, checkpoints), summary.json, config.toml and resume.safetensors.
 Ctrl-C or SIGTERM finishes the episode in flight, writes a checkpoint and prints how to resume.
+The default budget (300 episodes, --preset cpu) takes about 3.5 minutes on 2 CPU cores at
+paper-45 (~0.7 s per 200-slot episode; --preset paper ~1.1 s). docs/learners.md says how well
+it learns.
 """
 
 from __future__ import annotations
