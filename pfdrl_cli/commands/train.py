@@ -286,10 +286,11 @@ command = _build_command()
 
 
 def _render(res: dict[str, Any]) -> None:
-    stdout.print(f"[bold]{res['status']}[/]: {res['episodes']} episodes in {res['wall_s']:.1f} s -> {res['run_dir']}")
+    stdout.print(f"[bold]{res['status']}[/]: {res['episodes']} episodes in {res['wall_s']:.1f} s -> {res['run_dir']}",
+                 soft_wrap=True)
     if res["final_mean_return"] is not None:
         stdout.print(f"last 10% of episodes: mean return {res['final_mean_return']:.2f}, "
-                     f"objective 6a {res['final_avg_rate_bps'] / 1e6:.3f} Mbit/s")
-    stdout.print(f"checkpoint: {res['last_checkpoint']}  evaluate: pfdrl evaluate {res['run_dir']}")
+                     f"objective 6a {res['final_avg_rate_bps'] / 1e6:.3f} Mbit/s", soft_wrap=True)
+    stdout.print(f"checkpoint: {res['last_checkpoint']}  evaluate: pfdrl evaluate {res['run_dir']}", soft_wrap=True)
     if res["status"] == "interrupted":
-        stdout.print(f"interrupted; resume with: {res['resume_command']}")
+        stdout.print(f"interrupted; resume with: {res['resume_command']}", soft_wrap=True)
