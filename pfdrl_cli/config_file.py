@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from pfdrl_cli.atomic import atomic_write
 from pfdrl_cli.errors import UsageError
 
 if sys.version_info >= (3, 11):
@@ -56,9 +57,7 @@ def write_config(path: Path, train: dict[str, Any], learner: dict[str, Any], sce
     header = ("pfdrl run configuration, fully resolved.\n"
               f"Reproduce this run: pfdrl train --config {path} --out NEW_DIR")
     text = dumps({"train": train, "learner": learner, "scenario": scenario}, header)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    atomic_write(path, text)
 
 
 def read_config(path: Path) -> dict[str, dict[str, Any]]:

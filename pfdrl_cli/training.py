@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from pfdrl_cli.atomic import atomic_write
 from pfdrl_cli.errors import RunFailure, UsageError
 from pfdrl_cli.sim import Scenario, UavMecEnv, spawn_env_seeds
 
@@ -111,19 +112,6 @@ class RunLock:
             fcntl.flock(self._fd, fcntl.LOCK_UN)
             os.close(self._fd)
             self._fd = None
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise RunFailure(f"cannot write {path}: {e.strerror or e}; the previous checkpoint stays usable") from None
 
 
 class _Run:
@@ -296,7 +284,7 @@ def _checkpoint(learner: Any, runs: list[_Run], writers: list[Any], env_steps: i
         }
         tensors = _single_run(dict(full), r, learner)
         data = canonical_safetensors(save({k: v.contiguous() for k, v in tensors.items()}, resume_meta))
-        _atomic_write_bytes(r.run_dir / RESUME_FILE, data)
+        atomic_write(r.run_dir / RESUME_FILE, data, "; the previous checkpoint stays usable")
         r.last_checkpoint = name
         write_summary(r.run_dir, _summary(r, spec, "running", wall_s))
     return name

@@ -247,17 +247,22 @@ def test_full_tmpfs_stops_evaluate_with_one_line(tmp_path, capsys):
 def test_oserror_anywhere_is_one_line_not_an_internal_error(tmp_path, capsys, monkeypatch):
     """A write error outside the record layer (e.g. resume.safetensors on a full disk) still gives one
     line naming the file, exit 1."""
-    import pfdrl_cli.training as T
+    import pfdrl_cli.atomic as A
 
-    def full(path: Path, data: bytes) -> None:
-        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+    real_replace = A.os.replace
 
-    monkeypatch.setattr(T, "_atomic_write_bytes", full)
+    def full(src: str, dst: str) -> None:  # the disk fills up exactly when resume.safetensors lands
+        if str(dst).endswith("resume.safetensors"):
+            raise OSError(errno.ENOSPC, "No space left on device", str(dst))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(A.os, "replace", full)
     out = tmp_path / "run"
     code = main(["train", *SMOKE, "--episodes", "1", "--out", str(out)])
     assert code == 1
     _one_error_line(capsys.readouterr().err, "resume.safetensors", "No space left on device")
     assert [e["episode"] for e in open_log(out).episodes()] == [0]
+    assert not list(out.glob("*.tmp")) and not list(out.glob(".*.tmp"))  # the temp file is cleaned up
 
 
 # ---------------------------------------------------------------------------------------------

@@ -9,13 +9,13 @@ report can be rebuilt without the MCAP logs.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pfdrl_cli.atomic import atomic_write
 from pfdrl_cli.errors import DataError
 
 RESULTS_FILE = "results.json"
@@ -74,11 +74,7 @@ def write_results(run_dir: Path, cell: Cell, episodes: list[dict[str, Any]], wal
         "violations": [[int(x) for x in e["violations"]] for e in episodes],
         **extra,
     }
-    path = run_dir / RESULTS_FILE
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, separators=(",", ":")))
-    os.replace(tmp, path)
-    return path
+    return atomic_write(run_dir / RESULTS_FILE, json.dumps(data, separators=(",", ":")))
 
 
 @dataclass(frozen=True)

@@ -220,6 +220,13 @@ def write_report(report: dict[str, Any], results: list[RunResult], out: Path, co
     return paths
 
 
+def _save(plt: Any, fig: Any, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def write_figures(report: dict[str, Any], out: Path) -> list[Path]:
     """Fig. 2 (curves, mean and min-max band), Fig. 3 (per-UAV return), Fig. 4 (alpha sweep)."""
     try:
@@ -243,11 +250,7 @@ def write_figures(report: dict[str, Any], out: Path) -> list[Path]:
         ax.set_ylabel("return per UAV (mean of 10 episodes)")
         ax.set_title(f"Fig. 2: {sc_label} ({len(next(iter(s['algorithms'].values()))['seeds'])} seeds, min-max band)")
         ax.legend()
-        fig.tight_layout()
-        p = out / f"fig2_curves_{sc_label}.png"
-        fig.savefig(p, dpi=120)
-        plt.close(fig)
-        paths.append(p)
+        paths.append(_save(plt, fig, out / f"fig2_curves_{sc_label}.png"))
         if s["pf_label"] and "maddpg" in s["algorithms"]:
             pf, base = s["algorithms"][s["pf_label"]], s["algorithms"]["maddpg"]
             n = len(pf["per_uav_return"])
@@ -259,11 +262,7 @@ def write_figures(report: dict[str, Any], out: Path) -> list[Path]:
             ax.set_ylabel("local return per episode (last 10%)")
             ax.set_title(f"Fig. 3: per-UAV local return, {sc_label}")
             ax.legend()
-            fig.tight_layout()
-            p = out / f"fig3_per_uav_{sc_label}.png"
-            fig.savefig(p, dpi=120)
-            plt.close(fig)
-            paths.append(p)
+            paths.append(_save(plt, fig, out / f"fig3_per_uav_{sc_label}.png"))
         sweep = {lb: st for lb, st in s["algorithms"].items() if lb.startswith("pf-maddpg-a") or lb == "maddpg"}
         if len(sweep) > 1 and any(lb.startswith("pf-maddpg-a") for lb in sweep):
             fig, ax = plt.subplots(figsize=(7, 4))
@@ -275,9 +274,5 @@ def write_figures(report: dict[str, Any], out: Path) -> list[Path]:
             ax.set_ylabel("return per UAV (mean of 10 episodes)")
             ax.set_title(f"Fig. 4: mixing weight alpha, {sc_label}")
             ax.legend()
-            fig.tight_layout()
-            p = out / f"fig4_alpha_{sc_label}.png"
-            fig.savefig(p, dpi=120)
-            plt.close(fig)
-            paths.append(p)
+            paths.append(_save(plt, fig, out / f"fig4_alpha_{sc_label}.png"))
     return paths

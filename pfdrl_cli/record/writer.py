@@ -30,6 +30,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from pfdrl_cli import __version__
+from pfdrl_cli.atomic import atomic_write
 from pfdrl_cli.errors import RunFailure, UsageError
 from pfdrl_cli.jsonutil import json_default
 from pfdrl_cli.record import foxglove as fox
@@ -76,19 +77,8 @@ def write_summary(run_dir: str | Path, data: Mapping[str, Any]) -> Path:
     """Write `summary.json` atomically (temp file in the same directory + os.replace)."""
     d = Path(run_dir)
     d.mkdir(parents=True, exist_ok=True)
-    target = d / "summary.json"
-    tmp = d / f".summary.json.{os.getpid()}.tmp"
     text = json.dumps(dict(data), indent=2, sort_keys=True, default=json_default) + "\n"
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise RunFailure(f"cannot write {target}: {e.strerror or e}") from None
-    return target
+    return atomic_write(d / "summary.json", text)
 
 
 def config_json(config: Mapping[str, Any]) -> str:

@@ -1,0 +1,28 @@
+"""Atomic file replacement: write a temp file beside the target, fsync, os.replace.
+
+A reader (or a crash) sees either the old file or the new one, never half of either.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pfdrl_cli.errors import RunFailure
+
+
+def atomic_write(path: Path, data: bytes | str, what: str = "") -> Path:
+    """Replace `path` with `data`; one-line RunFailure naming the file on any OS error."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    raw = data.encode("utf-8") if isinstance(data, str) else data
+    try:
+        with open(tmp, "wb") as f:
+            f.write(raw)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise RunFailure(f"cannot write {path}: {e.strerror or e}{what}") from None
+    return path
