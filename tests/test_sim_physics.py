@@ -187,3 +187,11 @@ def test_more_uavs_than_corners_start_on_the_perimeter():
     on_edge = (np.isclose(xy, 0.0) | np.isclose(xy, 200.0)).any(axis=1)
     assert on_edge.all()
     assert len({tuple(p) for p in xy.round(6)}) == 8
+
+
+def test_start_inset_moves_the_corners_inward():
+    sc = load_scenario("paper-30", uav_start_inset_m=15.0)
+    np.testing.assert_allclose(ph.initial_uav_xy(sc), [[15, 15], [185, 15], [15, 185], [185, 185]])
+    np.testing.assert_allclose(ph.initial_uav_xy(load_scenario("paper-30"))[3], [200, 200])  # default: the corner
+    with pytest.raises(Exception, match="uav_start_inset_m"):
+        load_scenario("paper-30", uav_start_inset_m=100.0)

@@ -26,7 +26,8 @@ def initial_uav_xy(sc: Scenario) -> np.ndarray:
         s = 4 * L * (k + 0.5) / extra
         side, u = divmod(s, L)
         pts.append([(u, 0.0), (L, u), (L - u, L), (0.0, L - u)][int(side) % 4])
-    return np.asarray(pts, dtype=np.float64)
+    inset = sc.uav_start_inset_m
+    return np.clip(np.asarray(pts, dtype=np.float64), inset, L - inset)
 
 
 def clip_unit_disc(action: np.ndarray) -> np.ndarray:

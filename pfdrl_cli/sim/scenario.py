@@ -65,6 +65,7 @@ class Scenario:
     heterogeneity: float = 0.0  # 0 = IID uniform users, 1 = all users in the hotspots
     reward_sharing: str = "team"  # "team": eq 7 as written; "local": each UAV's own term
     uav_start: str = "corners"  # "corners" (the paper) then evenly along the edges for N > 4
+    uav_start_inset_m: float = 0.0  # start this far inside the area (0: exactly at the corners)
 
     # ---- derived quantities (DESIGN.md: derived, never tuned) ----
     @property
@@ -115,7 +116,7 @@ _POSITIVE = {
     "uav_speed_max_mps", "bandwidth_hz", "rho0", "user_power_w", "noise_w", "uav_mass_kg",
     "cycles_per_bit", "cpu_hz",
 }
-_NON_NEGATIVE = {"user_speed_max_mps", "gamma_c", "psi_m", "phi_m", "penalty"}
+_NON_NEGATIVE = {"user_speed_max_mps", "gamma_c", "psi_m", "phi_m", "penalty", "uav_start_inset_m"}
 _CHOICES = {"reward_sharing": ("team", "local"), "uav_start": ("corners",)}
 _DB_KEYS = {"rho0_db": ("rho0", lambda v: 10 ** (v / 10)), "noise_dbm": ("noise_w", lambda v: 10 ** (v / 10) / 1e3)}
 _HOTSPOT_KEYS = {f.name for f in dataclasses.fields(Hotspot)}
@@ -233,6 +234,8 @@ def _check_geometry(sc: Scenario, source: str) -> None:
     for i, h in enumerate(sc.hotspots):
         if not (0 <= h.x_m <= L and 0 <= h.y_m <= L):
             raise UsageError(f"{_where(source, f'hotspots[{i}]')} centre is outside the area [0, {L}]^2")
+    if sc.uav_start_inset_m >= L / 2:
+        raise UsageError(f"{_where(source, 'uav_start_inset_m')} must be < area_m / 2 (got {sc.uav_start_inset_m})")
     if sc.heterogeneity > 0 and not sc.hotspots:
         raise UsageError(f"{_where(source, 'heterogeneity')} > 0 needs at least one hotspot")
     starts = initial_uav_xy(sc)
