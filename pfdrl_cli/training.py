@@ -117,7 +117,7 @@ class RunLock:
 class _Run:
     """Per-run state that is not batched: seeds, noise generator, writer, counters."""
 
-    def __init__(self, index: int, seed: int, run_dir: Path, spec: TrainSpec) -> None:
+    def __init__(self, index: int, seed: int, run_dir: Path) -> None:
         self.index, self.seed, self.run_dir = index, int(seed), run_dir
         ss = np.random.SeedSequence(self.seed)
         self.episode_root, noise_ss = ss.spawn(2)
@@ -147,7 +147,7 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
     R, E, N = len(spec.seeds), spec.num_envs, sc.num_uavs
     if spec.episodes % E:
         raise UsageError(f"--episodes ({spec.episodes}) must be a multiple of --envs ({E})")
-    runs = [_Run(i, s, d, spec) for i, (s, d) in enumerate(zip(spec.seeds, spec.run_dirs, strict=True))]
+    runs = [_Run(i, s, d) for i, (s, d) in enumerate(zip(spec.seeds, spec.run_dirs, strict=True))]
     env = UavMecEnv(sc, num_envs=R * E, seed=0)  # episode seeds always come from the runs
     learner = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=list(spec.seeds))
     env_steps = 0
