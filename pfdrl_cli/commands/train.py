@@ -214,9 +214,12 @@ def _check_device(device: str) -> None:
 def _resume_spec(run_dir: Path, episodes: int | None, record: str, device: str):
     from pfdrl_cli.learn import LearnerConfig
     from pfdrl_cli.record import open_log
-    from pfdrl_cli.training import TrainSpec
+    from pfdrl_cli.training import RESUME_FILE, TrainSpec
 
     prepare_run_dir(run_dir, resume=True, option="--resume")
+    if not (run_dir / RESUME_FILE).is_file():  # checked before the log, which may be cut anywhere
+        raise UsageError(f"--resume {run_dir}: no {RESUME_FILE} (the run never reached a checkpoint; "
+                         "start it again with --out)")
     log = open_log(run_dir)
     meta = log.metadata
     config = meta["config"]
