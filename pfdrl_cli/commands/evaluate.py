@@ -9,6 +9,7 @@ run.mcap and summary.json. Episode i of seed S always sees the same world, whate
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -64,21 +65,11 @@ def command(
     ),
     json_out: bool = typer.Option(False, "--json", help="Print the results as one JSON document on stdout."),
 ) -> None:
+    opts = RolloutOptions(episodes=episodes, envs=envs, out=out, record=record, foxglove=foxglove)
     if run is not None:
         if policy is not None or scenario is not None or users is not None:
             raise UsageError("give either a trained RUN or --policy (with --scenario/--users), not both")
-        result = evaluate_trained(
-            run,
-            checkpoint=checkpoint,
-            against=against,
-            episodes=episodes,
-            envs=envs,
-            seed=seed,
-            out=out,
-            record=record,
-            foxglove=foxglove,
-            json_out=json_out,
-        )
+        result = evaluate_trained(run, checkpoint=checkpoint, against=against, seed=seed, opts=opts)
     else:
         if policy is None:
             raise UsageError("give a trained RUN (directory or .mcap) or --policy random|hover|nearest")
@@ -88,13 +79,8 @@ def command(
             policy,
             scenario=scenario,
             users=users,
-            episodes=episodes,
-            envs=envs,
             seed=0 if seed is None else seed,
-            out=out,
-            record=record,
-            foxglove=foxglove,
-            json_out=json_out,
+            opts=opts,
         )
     render(result, json_out)
 
@@ -102,27 +88,37 @@ def command(
 TRAINED_SEED_OFFSET = 1_000_000  # evaluation worlds never coincide with training episodes
 
 
+@dataclass(frozen=True)
+class RolloutOptions:
+    """What every evaluation shares: budget, parallelism, where and what to log. Validated once."""
+
+    episodes: int
+    envs: int | None
+    out: Path | None
+    record: str
+    foxglove: bool
+
+    def __post_init__(self) -> None:
+        from pfdrl_cli.record import parse_record_mode
+
+        check_range(self.episodes, "--episodes", lo=1)
+        if self.envs is not None:
+            check_range(self.envs, "--envs", lo=1)
+        parse_record_mode(self.record)
+
+
 def evaluate_trained(
     run: str,
     *,
     checkpoint: str | None,
     against: str | None,
-    episodes: int,
-    envs: int | None,
     seed: int | None,
-    out: Path | None,
-    record: str,
-    foxglove: bool,
-    json_out: bool,
+    opts: RolloutOptions,
 ) -> dict[str, Any]:
     """Greedy evaluation of a trained run's checkpoint (its actor wrapped as a policy_fn)."""
     from pfdrl_cli.evaluation import load_trained_policy
-    from pfdrl_cli.record import parse_record_mode
 
-    check_range(episodes, "--episodes", lo=1)
-    if envs is not None:
-        check_range(envs, "--envs", lo=1)
-    parse_record_mode(record)
+    episodes = opts.episodes
     path = Path(run)
     if not path.exists():
         raise UsageError(f"RUN {path}: no such file or directory")
@@ -133,11 +129,10 @@ def evaluate_trained(
     check_range(eval_seed, "--seed", lo=0)
     label = f"{sc.name}-eval"
     config = {"command": "evaluate", "run": str(path), "checkpoint": trained.checkpoint, "episodes": episodes,
-              "num_envs": envs, "seed": eval_seed, "record": record, "train_config": trained.config}
+              "num_envs": opts.envs, "seed": eval_seed, "record": opts.record, "train_config": trained.config}
     cmd = f"pfdrl evaluate {path} --checkpoint {trained.checkpoint} --episodes {episodes} --seed {eval_seed}"
-    result = run_evaluation(sc, trained.policy, algo=trained.algo, label=label, episodes=episodes, envs=envs,
-                            seed=eval_seed, out=out, record=record, foxglove=foxglove, config=config, command=cmd,
-                            json_out=json_out)
+    result = run_evaluation(sc, trained.policy, algo=trained.algo, label=label, seed=eval_seed, opts=opts,
+                            config=config, command=cmd)
     result["checkpoint"] = trained.checkpoint
     result["trained_run"] = str(path)
     if baselines:
@@ -185,24 +180,14 @@ def evaluate_baseline(
     *,
     scenario: str | None,
     users: int | None,
-    episodes: int,
-    envs: int | None,
     seed: int,
-    out: Path | None,
-    record: str,
-    foxglove: bool,
-    json_out: bool,
+    opts: RolloutOptions,
 ) -> dict[str, Any]:
-    from pfdrl_cli.record import parse_record_mode
     from pfdrl_cli.sim import POLICIES
 
     if policy not in POLICY_NAMES:
         raise UsageError(f"--policy must be one of {', '.join(POLICY_NAMES)} (got {policy!r})")
-    check_range(episodes, "--episodes", lo=1)
     check_range(seed, "--seed", lo=0)
-    if envs is not None:
-        check_range(envs, "--envs", lo=1)
-    parse_record_mode(record)
     sc = resolve_scenario(scenario, users)
     label = sc.name if users is None else f"{sc.name}-u{sc.num_users}"
     rng = np.random.default_rng(
@@ -218,33 +203,19 @@ def evaluate_baseline(
         "policy": policy,
         "scenario": scenario or sc.name,
         "users": users,
-        "episodes": episodes,
-        "num_envs": envs,
+        "episodes": opts.episodes,
+        "num_envs": opts.envs,
         "seed": seed,
-        "record": record,
-        "foxglove": foxglove,
+        "record": opts.record,
+        "foxglove": opts.foxglove,
     }
     cmd = (
         f"pfdrl evaluate --policy {policy} --scenario {scenario or sc.name}"
         + (f" --users {users}" if users is not None else "")
-        + f" --episodes {episodes} --seed {seed} --record {record}"
-        + (" --foxglove" if foxglove else "")
+        + f" --episodes {opts.episodes} --seed {seed} --record {opts.record}"
+        + (" --foxglove" if opts.foxglove else "")
     )
-    result = run_evaluation(
-        sc,
-        policy_fn,
-        algo=policy,
-        label=label,
-        episodes=episodes,
-        envs=envs,
-        seed=seed,
-        out=out,
-        record=record,
-        foxglove=foxglove,
-        config=config,
-        command=cmd,
-        json_out=json_out,
-    )
+    result = run_evaluation(sc, policy_fn, algo=policy, label=label, seed=seed, opts=opts, config=config, command=cmd)
     result["policy"] = policy
     return result
 
@@ -255,19 +226,16 @@ def run_evaluation(
     *,
     algo: str,
     label: str,
-    episodes: int,
-    envs: int | None,
     seed: int,
-    out: Path | None,
-    record: str,
-    foxglove: bool,
+    opts: RolloutOptions,
     config: dict[str, Any],
     command: str,
-    json_out: bool,
 ) -> dict[str, Any]:
     """Roll a policy out into a new run directory; shared by baselines and trained runs."""
     from pfdrl_cli.record import RunWriter, write_summary
     from pfdrl_cli.rollout import aggregate, run_policy_episodes
+
+    episodes, envs, out, record, foxglove = opts.episodes, opts.envs, opts.out, opts.record, opts.foxglove
 
     num_envs = min(episodes, 16) if envs is None else min(envs, episodes)
     run_dir = prepare_run_dir(out if out is not None else default_run_dir(label, algo, seed))
