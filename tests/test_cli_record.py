@@ -13,6 +13,9 @@ from mcap.writer import Writer
 from pfdrl_cli.cli import main
 from pfdrl_cli.record import open_log
 
+# the evaluation most tests here start from: 5 nearest-policy episodes of smoke, 2 at a time, seed 4
+NEAREST_SMOKE = ["evaluate", "--policy", "nearest", "--scenario", "smoke", "--episodes", "5", "--envs", "2",
+                 "--seed", "4"]
 
 def run_json(capsys, argv: list[str]) -> dict:
     code = main(argv)
@@ -38,22 +41,7 @@ def run_dir(tmp_path, capsys) -> Path:
     out = tmp_path / "run"
     run_json(
         capsys,
-        [
-            "evaluate",
-            "--policy",
-            "nearest",
-            "--scenario",
-            "smoke",
-            "--episodes",
-            "5",
-            "--envs",
-            "2",
-            "--seed",
-            "4",
-            "--out",
-            str(out),
-            "--json",
-        ],
+        [*NEAREST_SMOKE, "--out", str(out), "--json"],
     )
     return out
 
@@ -62,22 +50,7 @@ def test_evaluate_json_matches_the_log(tmp_path, capsys):
     out = tmp_path / "ev"
     res = run_json(
         capsys,
-        [
-            "evaluate",
-            "--policy",
-            "nearest",
-            "--scenario",
-            "smoke",
-            "--episodes",
-            "5",
-            "--envs",
-            "2",
-            "--seed",
-            "4",
-            "--out",
-            str(out),
-            "--json",
-        ],
+        [*NEAREST_SMOKE, "--out", str(out), "--json"],
     )
     for key in (
         "mean_return",
