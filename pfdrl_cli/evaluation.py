@@ -15,6 +15,7 @@ import numpy as np
 
 from pfdrl_cli.errors import DataError, UsageError
 from pfdrl_cli.sim import Scenario
+from pfdrl_cli.sim.shield import shielded
 
 _CKPT = re.compile(r"^ep(\d+)$")
 
@@ -52,6 +53,8 @@ def load_trained_policy(path: Path, checkpoint: str | None = None) -> TrainedPol
     policy = greedy_policy(sd)
     meta = log.metadata
     sc: Scenario = log.scenario
+    if meta["config"]["learner"].get("shield", "off") == "map":  # runs from before the shield have none
+        policy = shielded(policy, sc)
     probe = np.zeros((1, sc.num_uavs, sc.obs_dim))
     try:
         policy(probe)

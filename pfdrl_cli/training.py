@@ -33,6 +33,7 @@ import numpy as np
 from pfdrl_cli.atomic import atomic_write
 from pfdrl_cli.errors import RunFailure, UsageError
 from pfdrl_cli.sim import Scenario, UavMecEnv, spawn_env_seeds
+from pfdrl_cli.sim.shield import shield_actions
 
 RESUME_FILE = "resume.safetensors"
 LOCK_FILE = ".lock"
@@ -186,6 +187,8 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
                 if not np.isfinite(action).all():
                     raise RunFailure(f"training diverged at episode {first}: non-finite actions; "
                                      f"last good checkpoint: {runs[0].last_checkpoint or 'none'}")
+                if cfg.shield == "map":  # the executed action is what the buffer and the log hold
+                    action = shield_actions(env.uav_xy, action.reshape(R * E, N, 2), sc).reshape(action.shape)
                 flat_action = action.reshape(R * E, N, 2)
                 obs, reward, done, info = env.step(flat_action)
                 next_state = env.state()

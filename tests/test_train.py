@@ -199,3 +199,18 @@ def test_bad_config_files_give_one_line_naming_the_file(tmp_path: Path, capsys, 
     err = capsys.readouterr().err
     assert needle in err and str(p) in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(("shield", "broken"), [("map", False), ("off", True)])
+def test_shield_keeps_every_logged_slot_free_of_violations(tmp_path: Path, capsys, shield, broken):
+    """With the default shield no training slot breaks 6b-6e (walls, obstacles, UAV pairs);
+    without it the random warmup from the corners breaks them. The log holds executed actions."""
+    out = tmp_path / shield
+    code = main(["train", "--scenario", "paper-30", "--preset", "smoke", "--episodes", "2",
+                 "--shield", shield, "--checkpoint-every", "0", "--out", str(out), "--json"])
+    capsys.readouterr()
+    assert code == 0
+    log = open_log(out)
+    violations = sum(int(np.sum(ep["violations"])) for ep in log.episodes())
+    assert (violations > 0) is broken
+    assert log.metadata["config"]["learner"]["shield"] == shield

@@ -17,6 +17,7 @@ from pfdrl_cli.errors import UsageError
 ALGOS = ("maddpg", "f-maddpg", "pf-maddpg", "apf-maddpg")
 RHOS = ("uniform", "buffer")
 PERSONALIZE = ("target", "eval")
+SHIELDS = ("map", "off")  # mirrors pfdrl_cli.sim.shield.SHIELDS (no sim import here)
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,7 @@ class LearnerConfig:
     personalize: str = "target"  # where theta*_n goes: target soft update or eval nets
     apf_lr: float = 0.01  # eta of the adaptive alpha (apf-maddpg)
     alpha_init: float = 0.5  # alpha_n at start (apf-maddpg)
+    shield: str = "map"  # project actions onto moves that keep 6c-6e (pfdrl_cli/sim/shield.py)
     device: str = "cpu"
 
     def __post_init__(self) -> None:
@@ -66,6 +68,7 @@ class LearnerConfig:
         _choice("algo", self.algo, ALGOS)
         _choice("rho", self.rho, RHOS)
         _choice("personalize", self.personalize, PERSONALIZE)
+        _choice("shield", self.shield, SHIELDS)
         for name in ("lr_actor", "lr_critic", "tau", "batch_size", "buffer_size", "update_every",
                      "updates_per_step", "aggregate_every", "noise_decay_episodes"):
             if getattr(self, name) <= 0:
@@ -164,5 +167,6 @@ HELP: dict[str, str] = {
     "personalize": "Where theta* goes: target (Algorithm 1: the target update) | eval (replaces the eval nets).",
     "apf_lr": "APF-MADDPG step size eta of the learned alpha_n.",
     "alpha_init": "APF-MADDPG initial alpha_n.",
+    "shield": "Action shield: map (keep moves inside the area, out of safe zones, psi apart) | off (the raw actor).",
     "device": "Torch device: cpu | cuda[:K].",
 }
