@@ -85,3 +85,43 @@ def test_shielded_policy_decodes_positions_from_the_observation():
     direct = shield_actions(env.uav_xy, outward(obs), SC)
     np.testing.assert_array_equal(shielded(outward, SC)(obs), direct)
     assert direct[:, 0].tolist() == [[0.0, 0.0], [0.0, 0.0]]  # UAV 0 starts in the (0, 0) corner
+
+
+def test_psi_zero_single_uav_and_no_obstacles_leave_free_moves_alone():
+    xy = np.array([[[100.0, 100.0], [104.0, 100.0], [20.0, 180.0], [180.0, 20.0]]])
+    a = np.array([[[1.0, 0.0], [-1.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])
+    np.testing.assert_array_equal(shield_actions(xy, a, load_scenario("paper-45", psi_m=0.0)), a.astype(np.float32))
+    one = load_scenario("paper-30", num_uavs=1, obstacles=[])
+    np.testing.assert_array_equal(shield_actions(np.array([[[50.0, 50.0]]]), np.array([[[0.6, -0.8]]]), one),
+                                  np.array([[[0.6, -0.8]]], dtype=np.float32))
+
+
+def test_non_finite_actions_hover():
+    xy = np.array([[[100.0, 100.0], [150.0, 100.0], [20.0, 180.0], [180.0, 20.0]]])
+    a = np.array([[[np.nan, 0.0], [np.inf, 0.0], [0.2, 0.2], [0.0, 0.0]]])
+    out = shield_actions(xy, a, SC)
+    assert np.isfinite(out).all() and not out[0, :2].any() and out[0, 2].tolist() == pytest.approx([0.2, 0.2])
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 6, 7, 8, 12])
+def test_any_uav_count_starts_apart_and_mostly_moves(n):
+    """Starts are distinct and psi apart for every N; shielded random moves rarely hover."""
+    sc = load_scenario("paper-30", num_uavs=n, obstacles=[], episode_slots=30)
+    env = UavMecEnv(sc, num_envs=8, seed=n)
+    env.reset()
+    rng = np.random.default_rng(n)
+    hovered = 0
+    for _ in range(sc.episode_slots):
+        safe = shield_actions(env.uav_xy, rng.uniform(-1, 1, (8, n, 2)), sc)
+        hovered += int((np.abs(safe).sum(-1) == 0).sum())
+        _, _, _, info = env.step(safe)
+        assert info["violations"].sum() == 0
+    assert hovered < 0.1 * 8 * n * sc.episode_slots
+
+
+def test_uav_between_two_neighbours_keeps_both():
+    xy = np.array([[[100.0, 100.0], [112.0, 100.0], [88.0, 100.0], [100.0, 112.0]]])
+    a = np.array([[[0.7, 0.7], [-1.0, 0.0], [1.0, 0.0], [0.0, -1.0]]])
+    out = shield_actions(xy, a, SC).astype(np.float64)
+    _, flags = ph.move_uavs(xy, out, SC)
+    assert not flags.any()

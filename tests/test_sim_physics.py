@@ -195,3 +195,12 @@ def test_start_inset_moves_the_corners_inward():
     np.testing.assert_allclose(ph.initial_uav_xy(load_scenario("paper-30"))[3], [200, 200])  # default: the corner
     with pytest.raises(Exception, match="uav_start_inset_m"):
         load_scenario("paper-30", uav_start_inset_m=100.0)
+
+
+def test_extra_uavs_never_share_a_corner_and_starts_closer_than_psi_are_refused():
+    for n in range(5, 13):
+        xy = ph.initial_uav_xy(load_scenario("paper-30", num_uavs=n, obstacles=[]))
+        d = np.sqrt(((xy[:, None] - xy[None]) ** 2).sum(-1)) + np.diag(np.full(n, np.inf))
+        assert d.min() >= 40.0, n
+    with pytest.raises(Exception, match="closer than psi_m"):
+        load_scenario("paper-30", num_uavs=12, obstacles=[], psi_m=70.0)  # 2 per edge: 66.7 m

@@ -17,15 +17,20 @@ C_6B_UAV_DISTANCE, C_6C_X_BOUNDARY, C_6D_Y_BOUNDARY, C_6E_OBSTACLE = range(4)
 
 
 def initial_uav_xy(sc: Scenario) -> np.ndarray:
-    """[N, 2] start positions: the four corners (the paper, section IV), then evenly on the edges."""
+    """[N, 2] start positions: the four corners (the paper, section IV), then evenly on the edges.
+
+    UAV 4 + k goes to edge k % 4 (bottom, right, top, left); the c UAVs of one edge sit at
+    L (j + 1) / (c + 1), j = 0..c-1, so no extra UAV ever shares a corner (N = 8: the midpoints).
+    """
     L = sc.area_m
     corners = [(0.0, 0.0), (L, 0.0), (0.0, L), (L, L)]
     pts = corners[: sc.num_uavs]
     extra = sc.num_uavs - len(pts)
-    for k in range(extra):  # walk the perimeter (length 4L) at evenly spaced arc positions
-        s = 4 * L * (k + 0.5) / extra
-        side, u = divmod(s, L)
-        pts.append([(u, 0.0), (L, u), (L - u, L), (0.0, L - u)][int(side) % 4])
+    for k in range(extra):
+        edge, j = k % 4, k // 4
+        c = len(range(edge, extra, 4))  # UAVs on this edge
+        u = L * (j + 1) / (c + 1)
+        pts.append([(u, 0.0), (L, u), (u, L), (0.0, u)][edge])
     inset = sc.uav_start_inset_m
     return np.clip(np.asarray(pts, dtype=np.float64), inset, L - inset)
 

@@ -15,6 +15,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from pfdrl_cli.errors import UsageError
 
 if sys.version_info >= (3, 11):
@@ -239,9 +241,14 @@ def _check_geometry(sc: Scenario, source: str) -> None:
     if sc.heterogeneity > 0 and not sc.hotspots:
         raise UsageError(f"{_where(source, 'heterogeneity')} > 0 needs at least one hotspot")
     starts = initial_uav_xy(sc)
+    gap = np.sqrt(((starts[:, None] - starts[None]) ** 2).sum(-1)) + np.diag(np.full(len(starts), np.inf))
+    if gap.min() < sc.psi_m:
+        a, b = (int(k) for k in np.unravel_index(np.argmin(gap), gap.shape))
+        raise UsageError(f"{_where(source, 'num_uavs')}: UAVs {a} and {b} would start {gap.min():.3g} m apart, "
+                         f"closer than psi_m = {sc.psi_m:g} (6b); use fewer UAVs or a larger area")
     for n, (ux, uy) in enumerate(starts):
         for i, (x, y, r) in enumerate(sc.obstacles):
-            if math.hypot(ux - x, uy - y) < r + sc.phi_m:
+            if (ux - x) ** 2 + (uy - y) ** 2 < (r + sc.phi_m) ** 2:  # the simulator's own test (6e)
                 raise UsageError(
                     f"{_where(source, f'obstacles[{i}]')} puts UAV {n}'s start ({ux:g}, {uy:g}) inside its "
                     f"safe zone (radius_m + phi_m = {r + sc.phi_m:g} m)"
