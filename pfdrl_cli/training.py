@@ -220,7 +220,8 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
                 r.episodes_done += E
             ckpt = None
             done_all = runs[0].episodes_done >= spec.episodes
-            if spec.checkpoint_every and (runs[0].episodes_done % spec.checkpoint_every == 0 or done_all):
+            periodic = spec.checkpoint_every and runs[0].episodes_done % spec.checkpoint_every == 0
+            if periodic or done_all:  # checkpoint_every = 0: at the end only (as --help says)
                 ckpt = _checkpoint(learner, runs, writers, env_steps, spec, time.perf_counter() - t_start)
             for r in runs:
                 yield EpisodeEvent(r.index, r.run_dir, r.episodes_done, spec.episodes, batch_summaries[r.index],

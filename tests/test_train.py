@@ -214,3 +214,19 @@ def test_shield_keeps_every_logged_slot_free_of_violations(tmp_path: Path, capsy
     violations = sum(int(np.sum(ep["violations"])) for ep in log.episodes())
     assert (violations > 0) is broken
     assert log.metadata["config"]["learner"]["shield"] == shield
+
+
+def test_trained_shielded_policy_beats_random_and_matches_hover_without_violations(tmp_path: Path, capsys):
+    """End to end through the CLI: train on smoke (120 episodes), then `evaluate --against`.
+    The final checkpoint exists even with --checkpoint-every 0 (at the end only, as --help says)."""
+    run = tmp_path / "run"
+    assert main([*SMOKE, "--episodes", "120", "--envs", "4", "--checkpoint-every", "0", "--record", "summary",
+                 "--out", str(run), "--json"]) == 0
+    capsys.readouterr()
+    assert open_log(run).checkpoint_names() == ["ep120"]
+    assert main(["evaluate", str(run), "--episodes", "16", "--against", "random,hover", "--out", str(tmp_path / "ev"),
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["violations"] == 0.0
+    assert res["mean_return"] > res["against"]["random"]["mean_return"] + 10.0
+    assert res["mean_return"] > res["against"]["hover"]["mean_return"] - 0.5  # smoke: 20 slots leave little to gain
