@@ -42,7 +42,12 @@ def test_tiny_compare_end_to_end_then_skip_then_from(tmp_path: Path, capsys):
         for s in (0, 1):
             d = out / "smoke" / algo / f"s{s}"
             assert {"run.mcap", "results.json", "summary.json"} <= {p.name for p in d.iterdir()}
-            assert len(read_results(d / "results.json").curve) == 4
+            res = read_results(d / "results.json")
+            assert len(res.curve) == 4
+            # the local return splits the same eq 7 reward by UAV: equal means over UAVs
+            assert res.local_return is not None and res.local_return.shape == res.returns.shape
+            np.testing.assert_allclose(res.local_return.mean(1), res.returns.mean(1), rtol=1e-5, atol=1e-3)
+    assert len(sc["table1"]["maddpg"]["per_uav_local_return_gain"]) == 2
     mtimes = {p: p.stat().st_mtime_ns for p in out.rglob("run.mcap")}
     # the same command again skips every finished run
     assert main([*TINY, "--jobs", "2", "--out", str(out), "--json"]) == 0
@@ -71,14 +76,16 @@ def test_batched_seeds_equal_runs_alone(tmp_path: Path, capsys):
         np.testing.assert_array_equal(a.returns, b.returns)  # bit-exact on CPU (docs/performance.md)
 
 
-def _synthetic(tmp_path: Path, algo: str, seed: int, level: float, t_conv: int) -> None:
-    cell = Cell("paper-30", "paper-30", None, None, algo, None, seed, 200, "cpu")
+def _synthetic(tmp_path: Path, algo: str, seed: int, level: float, t_conv: int, alpha: float | None = None,
+               local_share: list[float] | None = None) -> None:
+    cell = Cell("paper-30", "paper-30", None, None, algo, alpha, seed, 200, "cpu")
     d = cell.run_dir(tmp_path)
     d.mkdir(parents=True)
     curve = np.where(np.arange(200) < t_conv, 0.5 * level, level)
     eps = [{"episode": t, "return": [curve[t]] * 4, "avg_rate_bps": 1e7, "energy_j": [1.0] * 4,
             "violations": [0] * 4} for t in range(200)]
-    write_results(d, cell, eps, 1.0, {})
+    local = None if local_share is None else np.outer(curve, local_share)
+    write_results(d, cell, eps, 1.0, {"local_return": local})
 
 
 def test_report_from_result_files_gives_known_gains(tmp_path: Path, capsys):
@@ -90,6 +97,20 @@ def test_report_from_result_files_gives_known_gains(tmp_path: Path, capsys):
     assert t1["return_gain"] == pytest.approx(0.145)
     assert t1["convergence_gain"] == pytest.approx(150 / 70 - 1)
     assert t1["probability_of_improvement"] == 1.0
+
+
+def test_alpha_sweep_counts_the_default_pf_run_as_alpha_07_and_local_gains_are_per_uav(tmp_path: Path, capsys):
+    for s in range(3):
+        _synthetic(tmp_path, "maddpg", s, 100.0, 150, local_share=[1.0, 1.0, 1.0, 1.0])
+        _synthetic(tmp_path, "pf-maddpg", s, 110.0, 70, local_share=[1.2, 1.0, 0.9, 0.9])  # the default alpha
+        _synthetic(tmp_path, "pf-maddpg", s, 105.0, 90, alpha=0.3)  # a sweep point without logged slots
+    assert main(["compare", "--from", str(tmp_path), "--json", "--no-figures"]) == 0
+    sc = json.loads(capsys.readouterr().out)["scenarios"]["paper-30"]
+    assert {a: v["label"] for a, v in sc["alpha_sweep"].items()} == {"0.3": "pf-maddpg-a0.3", "0.7": "pf-maddpg"}
+    assert sc["vs_maddpg"]["pf-maddpg-a0.3"]["return_gain"] == pytest.approx(0.05)
+    assert sc["table1"]["maddpg"]["per_uav_local_return_gain"] == pytest.approx([0.32, 0.10, -0.01, -0.01])
+    assert sc["vs_maddpg"]["pf-maddpg-a0.3"]["per_uav_local_return_gain"] is None  # no local return there
+    assert sc["table1"]["maddpg"]["return_gain"] == pytest.approx(0.10)
 
 
 def test_bad_compare_values_exit_2(tmp_path: Path, capsys):

@@ -9,6 +9,7 @@ report can be rebuilt without the MCAP logs.
 from __future__ import annotations
 
 import json
+import dataclasses
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -59,9 +60,37 @@ def expand_grid(*, scenarios: list[tuple[str, str, int | None, float | None]], a
     return cells
 
 
+def local_returns(log: Any) -> np.ndarray | None:
+    """[T, N] each UAV's local return per episode, from the log's slots; None unless every slot is logged.
+
+    Eq 7 as written gives every UAV the team mean of R_n / R_max - E_n / e_max, so per-UAV returns
+    differ only by each UAV's own penalty. The local return drops the team mean: the sum over slots
+    of UAV n's own term, R_n / R_max - (E^f_n + E^c_n) / e_max - epsilon_n (what `reward_sharing =
+    "local"` pays), from the logged float32 rates and energies. Its mean over UAVs equals the
+    team return's (up to float32 rounding): it splits the same reward by who earned it (Fig. 3).
+    """
+    from pfdrl_cli.sim import physics as ph
+
+    episodes = log.episodes()
+    recorded = set(log.recorded_episodes())
+    if not episodes or any(e["episode"] not in recorded for e in episodes):
+        return None
+    sc = dataclasses.replace(log.scenario, reward_sharing="local")
+    out = np.empty((len(episodes), sc.num_uavs))
+    for i, e in enumerate(episodes):
+        st = log.steps(e["episode"])
+        energy = st["energy_flight_j"].astype(np.float64) + st["energy_compute_j"]
+        out[i] = ph.reward(st["rate_bps"].astype(np.float64), energy, st["violations"], sc).sum(axis=0)
+    return out
+
+
 def write_results(run_dir: Path, cell: Cell, episodes: list[dict[str, Any]], wall_s: float,
                   extra: dict[str, Any]) -> Path:
-    """The compact per-run result file (atomic write)."""
+    """The compact per-run result file (atomic write). `extra` may hold local_return [T, N] (or None)."""
+    extra = dict(extra)
+    local = extra.pop("local_return", None)
+    if local is not None:
+        extra["local_return"] = [[round(float(x), 6) for x in row] for row in local]
     data = {
         "version": RESULTS_VERSION,
         "cell": asdict(cell),
@@ -87,6 +116,7 @@ class RunResult:
     violations: np.ndarray  # [T, N]
     wall_s: float
     alpha_trace: np.ndarray | None  # [T, N] learned alpha (apf-maddpg) when recorded
+    local_return: np.ndarray | None = None  # [T, N] per-UAV local return (`local_returns`) when slots were logged
 
     @property
     def curve(self) -> np.ndarray:
@@ -103,11 +133,15 @@ def read_results(path: Path) -> RunResult:
                         avg_rate_bps=np.asarray(d["avg_rate_bps"], dtype=np.float64),
                         energy_j=np.asarray(d["energy_j"], dtype=np.float64),
                         violations=np.asarray(d["violations"], dtype=np.int64), wall_s=float(d["wall_s"]),
-                        alpha_trace=np.asarray(d["alpha"], dtype=np.float64) if d.get("alpha") else None)
+                        alpha_trace=np.asarray(d["alpha"], dtype=np.float64) if d.get("alpha") else None,
+                        local_return=(np.asarray(d["local_return"], dtype=np.float64)
+                                      if d.get("local_return") else None))
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise DataError(f"{path}: not a pfdrl results file ({type(e).__name__}: {e})") from None
     if returns.ndim != 2 or len(returns) == 0:
         raise DataError(f"{path}: results file holds no episodes")
+    if res.local_return is not None and res.local_return.shape != returns.shape:
+        raise DataError(f"{path}: local_return has shape {res.local_return.shape}, return {returns.shape}")
     return res
 
 

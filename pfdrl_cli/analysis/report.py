@@ -46,6 +46,9 @@ def _group_stats(runs: list[RunResult], convergence: str, target: float | None) 
         conv = [mt.convergence_episode(c).episode for c in curves]
     k = max(1, int(round(T * 0.1)))
     per_uav = np.array([r.returns[:T][-k:].mean(axis=0) for r in runs])  # [S, N]
+    has_local = all(r.local_return is not None for r in runs)
+    local = np.array([r.local_return[:T][-k:].mean(axis=0) for r in runs  # type: ignore[index]
+                      ]) if has_local else None  # [S, N]
     rate = np.array([r.avg_rate_bps[:T][-k:].mean() for r in runs])
     energy = np.array([r.energy_j[:T][-k:].sum(axis=1).mean() for r in runs])
     viol = np.array([r.violations[:T][-k:].sum(axis=1).mean() for r in runs])
@@ -60,6 +63,8 @@ def _group_stats(runs: list[RunResult], convergence: str, target: float | None) 
         "convergence_per_seed": conv,
         "per_uav_return": per_uav.mean(axis=0).tolist(),
         "per_uav_return_per_seed": per_uav.tolist(),
+        "per_uav_local_return": None if local is None else local.mean(axis=0).tolist(),
+        "per_uav_local_return_per_seed": None if local is None else local.tolist(),
         "avg_rate_bps": mt.summarize(rate),
         "energy_j": mt.summarize(energy),
         "violations": mt.summarize(viol),
@@ -92,7 +97,25 @@ def _pair(new: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
     res["per_uav_return_gain"] = [mt.return_gain(float(un[:, n].mean()), float(ub[:, n].mean()))
                                   for n in range(un.shape[1])]
     res["per_uav_return_gain_ci"] = [list(mt.gain_ci(un[:, n], ub[:, n], "return")[1:]) for n in range(un.shape[1])]
+    res["per_uav_local_return_gain"] = res["per_uav_local_return_gain_ci"] = None
+    if new["per_uav_local_return_per_seed"] is not None and base["per_uav_local_return_per_seed"] is not None:
+        ln, lb = np.array(new["per_uav_local_return_per_seed"]), np.array(base["per_uav_local_return_per_seed"])
+        res["per_uav_local_return_gain"] = [mt.return_gain(float(ln[:, n].mean()), float(lb[:, n].mean()))
+                                            for n in range(ln.shape[1])]
+        res["per_uav_local_return_gain_ci"] = [list(mt.gain_ci(ln[:, n], lb[:, n], "return")[1:])
+                                               for n in range(ln.shape[1])]
     return res
+
+
+def _sweep_alpha(label: str, st: dict[str, Any], labels: list[str]) -> float | None:
+    """The alpha of a pf-maddpg group in an alpha sweep; plain `pf-maddpg` runs used the default."""
+    if label.startswith("pf-maddpg-a"):
+        return float(st["alpha"])
+    if label == "pf-maddpg" and any(lb.startswith("pf-maddpg-a") for lb in labels) and "pf-maddpg-a0.7" not in labels:
+        from pfdrl_cli.learn.config import LearnerConfig
+
+        return LearnerConfig().alpha
+    return None
 
 
 def build_report(results: list[RunResult], convergence: str = "relative") -> dict[str, Any]:
@@ -119,8 +142,10 @@ def build_report(results: list[RunResult], convergence: str = "relative") -> dic
             np.array(stats[a]["final_return_per_seed"]), np.array(stats[b]["final_return_per_seed"])),
             "return_gain": mt.return_gain(stats[a]["final_return"]["mean"], stats[b]["final_return"]["mean"])}
             for a in labels for b in labels if a != b}
-        alpha_sweep = {str(stats[lb]["alpha"]): stats[lb]["final_return"] for lb in labels
-                       if lb.startswith("pf-maddpg-a")}
+        sweep_alphas = {lb: _sweep_alpha(lb, stats[lb], labels) for lb in labels}
+        alpha_sweep = {str(a): {**stats[lb]["final_return"], "label": lb} for lb, a in sweep_alphas.items()
+                       if a is not None}
+        vs_maddpg = {lb: _pair(stats[lb], stats["maddpg"]) for lb in labels if lb != "maddpg" and "maddpg" in stats}
         users = results_users(groups)
         scenarios[sc_label] = {
             "users": users,
@@ -130,6 +155,7 @@ def build_report(results: list[RunResult], convergence: str = "relative") -> dic
             "table1": table1,
             "pairs": pairs,
             "alpha_sweep": alpha_sweep,
+            "vs_maddpg": vs_maddpg,
             "paper_table1": ref["table1"].get(str(users)) if users is not None else None,
         }
     return {"convergence": convergence, "scenarios": scenarios, "reference": ref,
@@ -190,15 +216,35 @@ def render_markdown(report: dict[str, Any], command: str = "", wall_s: float | N
                              f"{p['probability_of_improvement']:.2f} |")
             lines.append("")
             if "maddpg" in s["table1"]:
-                g = s["table1"]["maddpg"]["per_uav_return_gain"]
-                lines += ["Per-UAV local return gain over MADDPG (Fig. 3; the paper: 13-18%): "
-                          + ", ".join(f"UAV {n}: {_pct(x)}" for n, x in enumerate(g)), ""]
+                t = s["table1"]["maddpg"]
+                lines += ["Per-UAV return gain over MADDPG (Fig. 3; the paper: 13-18%). Eq 7 pays every UAV the team "
+                          "mean, so the returns differ only by each UAV's own penalties; the local return splits the "
+                          "same reward by who earned it (docs/compare.md):", "",
+                          "| UAV | return gain [95% CI] | local return gain [95% CI] |", "| --- | --- | --- |"]
+                local, local_ci = t.get("per_uav_local_return_gain"), t.get("per_uav_local_return_gain_ci")
+                for n, x in enumerate(t["per_uav_return_gain"]):
+                    loc = "n/a (slots not logged)" if local is None else f"{_pct(local[n])}{_ci(local_ci[n])}"
+                    lines.append(f"| {n} | {_pct(x)}{_ci(t['per_uav_return_gain_ci'][n])} | {loc} |")
+                lines.append("")
+        if s.get("vs_maddpg"):
+            lines += ["Every algorithm against MADDPG:", "",
+                      "| algorithm | return gain [95% CI] | convergence-rate gain [95% CI] | P(improvement) |",
+                      "| --- | --- | --- | --- |"]
+            for label, p in s["vs_maddpg"].items():
+                lines.append(f"| {label} | {_pct(p['return_gain'])}{_ci(p['return_gain_ci'])} | "
+                             f"{_pct(p['convergence_gain'])}{_ci(p['convergence_gain_ci'])} | "
+                             f"{p['probability_of_improvement']:.2f} |")
+            lines.append("")
         if s["alpha_sweep"]:
-            lines += ["Alpha sweep (Fig. 4; the paper's best: 0.7):", "", "| alpha (L:G) | average return [95% CI] |",
-                      "| --- | --- |"]
+            lines += ["Alpha sweep (Fig. 4; the paper's best: 0.7):", "",
+                      "| alpha (L:G) | runs | seeds | average return [95% CI] | gain over MADDPG [95% CI] |",
+                      "| --- | --- | --- | --- | --- |"]
             for a, fr in sorted(s["alpha_sweep"].items(), key=lambda kv: float(kv[0])):
                 ratio = f"{round(10 * float(a))}:{10 - round(10 * float(a))}"
-                lines.append(f"| {a} ({ratio}) | {fr['mean']:.2f} [{fr['ci_low']:.2f}, {fr['ci_high']:.2f}] |")
+                p = s.get("vs_maddpg", {}).get(fr["label"])
+                gain = "n/a" if p is None else f"{_pct(p['return_gain'])}{_ci(p['return_gain_ci'])}"
+                lines.append(f"| {a} ({ratio}) | {fr['label']} | {fr['n']} | {fr['mean']:.2f} "
+                             f"[{fr['ci_low']:.2f}, {fr['ci_high']:.2f}] | {gain} |")
             lines.append("")
     return "\n".join(lines) + "\n"
 
@@ -253,22 +299,27 @@ def write_figures(report: dict[str, Any], out: Path) -> list[Path]:
         paths.append(_save(plt, fig, out / f"fig2_curves_{sc_label}.png"))
         if s["pf_label"] and "maddpg" in s["algorithms"]:
             pf, base = s["algorithms"][s["pf_label"]], s["algorithms"]["maddpg"]
-            n = len(pf["per_uav_return"])
+            key = "per_uav_local_return" if pf["per_uav_local_return"] and base["per_uav_local_return"] \
+                else "per_uav_return"
+            n = len(pf[key])
             fig, ax = plt.subplots(figsize=(6, 4))
             xs = np.arange(n)
-            ax.bar(xs - 0.2, base["per_uav_return"], 0.4, label="maddpg")
-            ax.bar(xs + 0.2, pf["per_uav_return"], 0.4, label=s["pf_label"])
+            for off, st, name in ((-0.2, base, "maddpg"), (0.2, pf, s["pf_label"])):
+                per_seed = np.array(st[key + "_per_seed"])
+                err = np.abs(np.percentile(per_seed, [2.5, 97.5], axis=0) - per_seed.mean(0))
+                ax.bar(xs + off, st[key], 0.4, yerr=err, capsize=3, label=name)
             ax.set_xticks(xs, [f"UAV {i}" for i in range(n)])
-            ax.set_ylabel("local return per episode (last 10%)")
+            ax.set_ylabel(("local" if key == "per_uav_local_return" else "team") + " return per episode (last 10%)")
             ax.set_title(f"Fig. 3: per-UAV local return, {sc_label}")
             ax.legend()
             paths.append(_save(plt, fig, out / f"fig3_per_uav_{sc_label}.png"))
-        sweep = {lb: st for lb, st in s["algorithms"].items() if lb.startswith("pf-maddpg-a") or lb == "maddpg"}
-        if len(sweep) > 1 and any(lb.startswith("pf-maddpg-a") for lb in sweep):
+        sweep = {fr["label"]: float(a) for a, fr in sorted(s["alpha_sweep"].items(), key=lambda kv: float(kv[0]))}
+        if sweep and "maddpg" in s["algorithms"]:
             fig, ax = plt.subplots(figsize=(7, 4))
-            for lb, st in sweep.items():
+            for lb in ["maddpg", *sweep]:
+                st = s["algorithms"][lb]
                 cb = st["curve_blocks"]
-                name = lb if lb == "maddpg" else (lambda a: f"L:G {round(10 * a)}:{10 - round(10 * a)}")(st["alpha"])
+                name = lb if lb == "maddpg" else f"L:G {round(10 * sweep[lb])}:{10 - round(10 * sweep[lb])}"
                 ax.plot(np.arange(len(cb["mean"])) * mt.BLOCK, cb["mean"], label=name)
             ax.set_xlabel("training episode")
             ax.set_ylabel("return per UAV (mean of 10 episodes)")

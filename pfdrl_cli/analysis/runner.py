@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from pfdrl_cli.analysis.grid import RESULTS_FILE, Cell, write_results
+from pfdrl_cli.analysis.grid import RESULTS_FILE, Cell, local_returns, write_results
 
 
 @dataclass(frozen=True)
@@ -117,7 +117,8 @@ def _train_cells(task: Task, out: Path) -> None:
     for c, d in zip(task.cells, dirs, strict=True):
         log = open_log(d)
         alpha = [m["alpha"] for m in log.train_metrics()] if c.algo == "apf-maddpg" else None
-        write_results(d, c, log.episodes(), wall / len(task.cells), {"alpha": alpha, "scenario": sc.to_dict()})
+        write_results(d, c, log.episodes(), wall / len(task.cells),
+                      {"alpha": alpha, "scenario": sc.to_dict(), "local_return": local_returns(log)})
 
 
 @dataclass
