@@ -1,6 +1,7 @@
 """Training throughput: the stacked learner against a per-agent-loop PyTorch MADDPG.
 
     python benchmarks/train_bench.py [--trials 5] [--updates 200]
+    python benchmarks/train_bench.py --grid      # time per update for N = 4, 8, 16 x M = 30 .. 500
 
 At Algorithm 1's cadence (one update per env step, batch 256) on `paper-45` (4 UAVs, 45 users),
 both learners on the same simulator with identical sizes. Prints, in one run: the machine's
@@ -109,8 +110,12 @@ def main() -> None:
     ap.add_argument("--updates", type=int, default=200)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--scenario", default="paper-45")
+    ap.add_argument("--grid", action="store_true", help="time per update over N x M instead")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.grid:
+        grid(args.trials, args.updates, args.threads)
+        return
     sc = load_scenario(args.scenario)
     env = UavMecEnv(sc, 1, seed=0)
     cfg = LearnerConfig.from_preset("paper", algo="pf-maddpg", warmup_steps=0)
@@ -139,6 +144,29 @@ def main() -> None:
           f"env steps/s x{s_naive / s_stacked:.2f}")
     for preset in PRESETS:
         print(preset_line(preset, env, max(args.trials // 2, 1)))
+
+
+def grid(trials: int, updates: int, threads: int) -> None:
+    """Time per stacked update (Algorithm 1 cadence, batch 256, one run) as N and M grow."""
+    print(f"# time per update, pf-maddpg, batch 256, one run, {threads} threads, best of {trials}, "
+          f"load average {os.getloadavg()[0]:.2f}")
+    print("| N \\ M | " + " | ".join(str(m) for m in GRID_M) + " |")
+    print("| --- |" + " ---: |" * len(GRID_M))
+    for N in GRID_N:
+        cells = []
+        for M in GRID_M:
+            sc = load_scenario("paper-45", num_uavs=N, num_users=M, obstacles=[])
+            env = UavMecEnv(sc, 1, seed=0)
+            cfg = LearnerConfig.from_preset("paper", algo="pf-maddpg", warmup_steps=0)
+            learner = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=[0])
+            filled(learner, None, env, 2000)
+            t = best_of(trials, lambda lr=learner: timed(lambda: lr.maybe_update(1), max(updates // 4, 20)))
+            gf = update_flops(learner, cfg.batch_size) / t / 1e9
+            cells.append(f"{t * 1e3:.2f} ms ({gf:.0f} GFLOP/s, S={env.state_dim})")
+        print(f"| {N} | " + " | ".join(cells) + " |")
+
+
+GRID_N, GRID_M = (4, 8, 16), (30, 45, 100, 500)
 
 
 def preset_line(preset: str, env: UavMecEnv, trials: int) -> str:
