@@ -25,16 +25,25 @@ from pfdrl_cli.learn import LearnerConfig
 from pfdrl_cli.sim import load_scenario
 from pfdrl_cli.training import TrainSpec, train
 
+WARM_EPISODES = 2  # untimed: the 256-step warm-up and the first batch_size transitions fall in these
+
 
 def run(sc, cfg, seeds: list[int], episodes: int, root: Path) -> float:
+    """Seconds for `episodes` training episodes of every run, timed after WARM_EPISODES untimed ones.
+
+    Timing from the first episode would count warm-up slots (no updates) as training: with a
+    256-step warm-up, 3 timed episodes would hold only 344 slots of updates out of 600.
+    """
     dirs = tuple(root / f"s{s}-{len(seeds)}-{time.monotonic_ns()}" for s in seeds)
     for d in dirs:
         d.mkdir(parents=True)
-    spec = TrainSpec(scenario=sc, learner=cfg, episodes=episodes, seeds=tuple(seeds), run_dirs=dirs,
-                     record="summary", checkpoint_every=0)
-    t0 = time.perf_counter()
-    for _ in train(spec):
-        pass
+    spec = TrainSpec(scenario=sc, learner=cfg, episodes=episodes + WARM_EPISODES, seeds=tuple(seeds),
+                     run_dirs=dirs, record="summary", checkpoint_every=0)
+    t0 = None
+    for ev in train(spec):
+        if t0 is None and getattr(ev, "episodes_done", 0) >= WARM_EPISODES and ev.run == len(seeds) - 1:
+            t0 = time.perf_counter()
+    assert t0 is not None
     return time.perf_counter() - t0
 
 
