@@ -99,6 +99,20 @@ def test_report_from_result_files_gives_known_gains(tmp_path: Path, capsys):
     assert t1["probability_of_improvement"] == 1.0
 
 
+def test_a_seed_that_never_converges_counts_at_the_budget(tmp_path: Path, capsys):
+    for s in range(3):
+        _synthetic(tmp_path, "pf-maddpg", s, 110.0, 50)
+    _synthetic(tmp_path, "maddpg", 0, 100.0, 100)
+    _synthetic(tmp_path, "maddpg", 1, 100.0, 100)
+    _synthetic(tmp_path, "maddpg", 2, 100.0, 195)  # still jumping in the last 10%: not settled
+    assert main(["compare", "--from", str(tmp_path), "--json", "--no-figures"]) == 0
+    sc = json.loads(capsys.readouterr().out)["scenarios"]["paper-30"]
+    assert sc["algorithms"]["maddpg"]["convergence_per_seed"][2] is None
+    t1 = sc["table1"]["maddpg"]
+    assert t1["converged_seeds"] == [3, 2]
+    assert t1["convergence_gain"] == pytest.approx((100 + 100 + 200) / 3 / 50 - 1)  # censored at T = 200
+
+
 def test_alpha_sweep_counts_the_default_pf_run_as_alpha_07_and_local_gains_are_per_uav(tmp_path: Path, capsys):
     for s in range(3):
         _synthetic(tmp_path, "maddpg", s, 100.0, 150, local_share=[1.0, 1.0, 1.0, 1.0])

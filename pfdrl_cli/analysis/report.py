@@ -81,12 +81,14 @@ def _group_stats(runs: list[RunResult], convergence: str, target: float | None) 
 def _pair(new: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
     fn, fb = np.array(new["final_return_per_seed"]), np.array(base["final_return_per_seed"])
     g, lo, hi = mt.gain_ci(fn, fb, "return")
-    cn = np.array([c for c in new["convergence_per_seed"] if c is not None], dtype=np.float64)
-    cb = np.array([c for c in base["convergence_per_seed"] if c is not None], dtype=np.float64)
+    # A seed that never converges within the budget counts as converging at the budget T: a
+    # lower bound on its T_conv (right-censored), so dropping it cannot make an algorithm that
+    # often fails to converge look fast. The gain is then a bound, in the direction of the censoring.
+    cn, cb = _censored(new), _censored(base)
     res: dict[str, Any] = {
         "return_gain": g, "return_gain_ci": [lo, hi],
         "probability_of_improvement": mt.probability_of_improvement(fn, fb),
-        "converged_seeds": [int(len(cn)), int(len(cb))],
+        "converged_seeds": [_converged(new), _converged(base)],
     }
     if len(cn) and len(cb) and cn.mean() > 0:
         cg, clo, chi = mt.gain_ci(cn, cb, "convergence")
@@ -105,6 +107,15 @@ def _pair(new: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
         res["per_uav_local_return_gain_ci"] = [list(mt.gain_ci(ln[:, n], lb[:, n], "return")[1:])
                                                for n in range(ln.shape[1])]
     return res
+
+
+def _censored(st: dict[str, Any]) -> np.ndarray:
+    """Per-seed T_conv with seeds that never converged set to the budget (episodes)."""
+    return np.array([st["episodes"] if c is None else c for c in st["convergence_per_seed"]], dtype=np.float64)
+
+
+def _converged(st: dict[str, Any]) -> int:
+    return sum(c is not None for c in st["convergence_per_seed"])
 
 
 def _sweep_alpha(label: str, st: dict[str, Any], labels: list[str]) -> float | None:
