@@ -8,8 +8,8 @@ report can be rebuilt without the MCAP logs.
 
 from __future__ import annotations
 
-import json
 import dataclasses
+import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
