@@ -85,7 +85,7 @@ def _synthetic(tmp_path: Path, algo: str, seed: int, level: float, t_conv: int, 
     eps = [{"episode": t, "return": [curve[t]] * 4, "avg_rate_bps": 1e7, "energy_j": [1.0] * 4,
             "violations": [0] * 4} for t in range(200)]
     local = None if local_share is None else np.outer(curve, local_share)
-    write_results(d, cell, eps, 1.0, {"local_return": local})
+    write_results(d, cell, eps, 1.0, {}, local_return=local)
 
 
 def test_report_from_result_files_gives_known_gains(tmp_path: Path, capsys):

@@ -85,12 +85,10 @@ def local_returns(log: Any) -> np.ndarray | None:
 
 
 def write_results(run_dir: Path, cell: Cell, episodes: list[dict[str, Any]], wall_s: float,
-                  extra: dict[str, Any]) -> Path:
-    """The compact per-run result file (atomic write). `extra` may hold local_return [T, N] (or None)."""
-    extra = dict(extra)
-    local = extra.pop("local_return", None)
-    if local is not None:
-        extra["local_return"] = [[round(float(x), 6) for x in row] for row in local]
+                  extra: dict[str, Any], local_return: np.ndarray | None = None) -> Path:
+    """The compact per-run result file (atomic write); `local_return` [T, N] from `local_returns`."""
+    if local_return is not None:
+        extra = {**extra, "local_return": [[round(float(x), 6) for x in row] for row in local_return]}
     data = {
         "version": RESULTS_VERSION,
         "cell": asdict(cell),

@@ -144,11 +144,12 @@ def build_report(results: list[RunResult], convergence: str = "relative") -> dic
         stats = {label: _group_stats(runs, convergence, target) for label, runs in sorted(groups.items())}
         labels = list(stats)
         pf = _pf_label(labels)
+        vs_maddpg = {lb: _pair(stats[lb], stats["maddpg"]) for lb in labels if lb != "maddpg" and "maddpg" in stats}
         table1 = {}
-        if pf is not None:
+        if pf is not None:  # PF-MADDPG against MADDPG is already in vs_maddpg (same pair, same bootstrap)
             for base in BASELINES:
                 if base in stats:
-                    table1[base] = _pair(stats[pf], stats[base])
+                    table1[base] = vs_maddpg[pf] if base == "maddpg" else _pair(stats[pf], stats[base])
         pairs = {f"{a} vs {b}": {"probability_of_improvement": mt.probability_of_improvement(
             np.array(stats[a]["final_return_per_seed"]), np.array(stats[b]["final_return_per_seed"])),
             "return_gain": mt.return_gain(stats[a]["final_return"]["mean"], stats[b]["final_return"]["mean"])}
@@ -156,7 +157,6 @@ def build_report(results: list[RunResult], convergence: str = "relative") -> dic
         sweep_alphas = {lb: _sweep_alpha(lb, stats[lb], labels) for lb in labels}
         alpha_sweep = {str(a): {**stats[lb]["final_return"], "label": lb} for lb, a in sweep_alphas.items()
                        if a is not None}
-        vs_maddpg = {lb: _pair(stats[lb], stats["maddpg"]) for lb in labels if lb != "maddpg" and "maddpg" in stats}
         users = results_users(groups)
         scenarios[sc_label] = {
             "users": users,
@@ -321,7 +321,7 @@ def write_figures(report: dict[str, Any], out: Path) -> list[Path]:
                 ax.bar(xs + off, st[key], 0.4, yerr=err, capsize=3, label=name)
             ax.set_xticks(xs, [f"UAV {i}" for i in range(n)])
             ax.set_ylabel(("local" if key == "per_uav_local_return" else "team") + " return per episode (last 10%)")
-            ax.set_title(f"Fig. 3: per-UAV local return, {sc_label}")
+            ax.set_title(f"Fig. 3: per-UAV {'local' if key == 'per_uav_local_return' else 'team'} return, {sc_label}")
             ax.legend()
             paths.append(_save(plt, fig, out / f"fig3_per_uav_{sc_label}.png"))
         sweep = {fr["label"]: float(a) for a, fr in sorted(s["alpha_sweep"].items(), key=lambda kv: float(kv[0]))}

@@ -118,7 +118,7 @@ def _train_cells(task: Task, out: Path) -> None:
         log = open_log(d)
         alpha = [m["alpha"] for m in log.train_metrics()] if c.algo == "apf-maddpg" else None
         write_results(d, c, log.episodes(), wall / len(task.cells),
-                      {"alpha": alpha, "scenario": sc.to_dict(), "local_return": local_returns(log)})
+                      {"alpha": alpha, "scenario": sc.to_dict()}, local_return=local_returns(log))
 
 
 @dataclass
