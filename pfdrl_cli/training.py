@@ -187,13 +187,20 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
                 if not np.isfinite(action).all():
                     raise RunFailure(f"training diverged at episode {first}: non-finite actions; "
                                      f"last good checkpoint: {runs[0].last_checkpoint or 'none'}")
-                if cfg.shield == "map":  # the executed action is what the buffer and the log hold
+                # The buffer holds the actor's own (noisy) action and the shield counts as part of
+                # the environment: the critic is queried at pi(o) in the targets (eq 9) and the
+                # actor loss (eq 11), so it must be trained on the same kind of action. Storing the
+                # shielded action instead left it extrapolating to actions it never saw (walls,
+                # |a| > 1), and its values ran away (docs/learners.md). The log holds what ran.
+                actor_action = action
+                if cfg.shield == "map":
                     action = shield_actions(env.uav_xy, action.reshape(R * E, N, 2), sc).reshape(action.shape)
                 flat_action = action.reshape(R * E, N, 2)
                 obs, reward, done, info = env.step(flat_action)
                 next_state = env.state()
-                learner.observe(state.reshape(R, E, -1), action, reward.reshape(R, E, N),
-                                next_state.reshape(R, E, -1), info["terminated"].reshape(R, E))
+                learner.observe(state.reshape(R, E, -1), actor_action, reward.reshape(R, E, N),
+                                next_state.reshape(R, E, -1), info["terminated"].reshape(R, E),
+                                info["truncated"].reshape(R, E))
                 state = next_state
                 env_steps += 1
                 m = learner.maybe_update(env_steps)

@@ -25,6 +25,8 @@ def make(seeds: tuple[int, ...] = (0,), fill: int = 300, data_seed: int = 7, **k
     learner = StackedMaddpg(cfg, OBS_INDEX, S, seeds=seeds)
     rng = np.random.default_rng(data_seed)
     R = len(seeds)
+    if not fill:
+        return learner
     one = (rng.uniform(-1, 1, (fill, S)), rng.uniform(-1, 1, (fill, N, 2)), rng.normal(size=(fill, N)),
            rng.uniform(-1, 1, (fill, S)), rng.uniform(size=fill) < 0.1)
     learner.observe(*(np.broadcast_to(x, (R,) + x.shape) for x in one))  # the same data in every run
@@ -49,22 +51,41 @@ def mlp(params: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> tor
     return x
 
 
+def hand_ego(o: torch.Tensor) -> torch.Tensor:
+    """The ego encoding written out per sample: own, others - own, users - own nearest first."""
+    out = []
+    for row in o.tolist():
+        own = row[:2]
+        others = [v - own[i % 2] for i, v in enumerate(row[2 : 2 * N])]
+        users = [(row[2 * N + 2 * m] - own[0], row[2 * N + 2 * m + 1] - own[1]) for m in range(M)]
+        users.sort(key=lambda u: u[0] ** 2 + u[1] ** 2)
+        out.append(own + others + [c for u in users for c in u])
+    return torch.tensor(out, dtype=o.dtype)
+
+
 def hand_losses(sd: dict[str, torch.Tensor], batch: Batch, gamma: float, r: int = 0,
-                actor_reg: float = 0.0) -> tuple[list[float], list[float]]:
-    """Eqs 9-11 with a loop over agents, from the state dict alone (plus openai/maddpg's p_reg)."""
+                actor_reg: float = 0.0, encoding: str = "raw") -> tuple[list[float], list[float]]:
+    """Eqs 9-11 with a loop over agents, from the state dict alone (plus openai/maddpg's p_reg).
+
+    With the ego encoding, actor n and critic n both see encode(o_n) instead of o_n and s.
+    """
     s, a, rew, s2, term = (t[r] for t in (batch.state, batch.action, batch.reward, batch.next_state, batch.terminated))
     idx = torch.as_tensor(OBS_INDEX)
-    a2 = [torch.tanh(mlp(layer_params(sd, "actor.target", r, j), s2[:, idx[j]])) for j in range(N)]
+    enc = hand_ego if encoding == "ego" else (lambda o: o)
+    obs = [enc(s[:, idx[j]]) for j in range(N)]
+    obs2 = [enc(s2[:, idx[j]]) for j in range(N)]
+    a2 = [torch.tanh(mlp(layer_params(sd, "actor.target", r, j), obs2[j])) for j in range(N)]
     critic, actor = [], []
     for n in range(N):
-        q2 = mlp(layer_params(sd, "critic.target", r, n), torch.cat([s2, *a2], 1))[:, 0]
+        view, view2 = (obs[n], obs2[n]) if encoding == "ego" else (s, s2)
+        q2 = mlp(layer_params(sd, "critic.target", r, n), torch.cat([view2, *a2], 1))[:, 0]
         y = rew[:, n] + gamma * (1 - term) * q2  # eq 9
-        q = mlp(layer_params(sd, "critic.eval", r, n), torch.cat([s, a.reshape(len(s), -1)], 1))[:, 0]
+        q = mlp(layer_params(sd, "critic.eval", r, n), torch.cat([view, a.reshape(len(s), -1)], 1))[:, 0]
         critic.append(float(((y - q) ** 2).mean()))  # eq 10
         acts = [a[:, j] for j in range(N)]
-        h = mlp(layer_params(sd, "actor.eval", r, n), s[:, idx[n]])
+        h = mlp(layer_params(sd, "actor.eval", r, n), obs[n])
         acts[n] = torch.tanh(h)
-        q_pi = mlp(layer_params(sd, "critic.eval", r, n), torch.cat([s, *acts], 1))
+        q_pi = mlp(layer_params(sd, "critic.eval", r, n), torch.cat([view, *acts], 1))
         actor.append(float(-q_pi.mean() + actor_reg * (h**2).mean()))  # eq 11 + regulariser
     return critic, actor
 
@@ -76,13 +97,15 @@ def sample(learner: StackedMaddpg, seed: int = 3) -> tuple[Batch, dict[str, torc
     return batch, learner._prepare(batch)
 
 
-def test_critic_and_actor_losses_equal_eqs_9_to_11_per_agent() -> None:
-    learner = make(seeds=(0, 1))
+@pytest.mark.parametrize("encoding", ["raw", "ego"])
+def test_critic_and_actor_losses_equal_eqs_9_to_11_per_agent(encoding: str) -> None:
+    learner = make(seeds=(0, 1), obs_encoding=encoding)
     train(learner, 5)  # targets differ from eval nets
     batch, x = sample(learner)
     critic, actor = learner._losses(learner.theta.layers, learner.mu, x)
     for r in range(2):
-        want_c, want_a = hand_losses(learner.state_dict(), batch, learner.config.gamma, r, learner.config.actor_reg)
+        want_c, want_a = hand_losses(learner.state_dict(), batch, learner.config.gamma, r,
+                                     learner.config.actor_reg, encoding)
         np.testing.assert_allclose(critic.view(2, N)[r].detach().numpy(), want_c, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(actor.view(2, N)[r].detach().numpy(), want_a, rtol=1e-5, atol=1e-6)
 
@@ -249,8 +272,9 @@ def test_per_agent_gradient_clip_matches_clip_grad_norm() -> None:
     torch.testing.assert_close(g, torch.stack(want), rtol=1e-6, atol=1e-8)
 
 
-def test_act_shapes_noise_and_greedy_policy() -> None:
-    learner = make(seeds=(0, 1))
+@pytest.mark.parametrize("encoding", ["raw", "ego"])
+def test_act_shapes_noise_and_greedy_policy(encoding: str) -> None:
+    learner = make(seeds=(0, 1), obs_encoding=encoding)
     obs = np.random.default_rng(0).uniform(-1, 1, (2, 5, N, 2 * N + 2 * M))
     a0 = learner.act(obs)
     assert a0.shape == (2, 5, N, 2) and a0.dtype == np.float32 and np.all(np.abs(a0) <= 1)
@@ -275,3 +299,92 @@ def test_check_finite_names_the_first_bad_tensor() -> None:
     with torch.no_grad():
         learner.mu_target[1, 3] = float("nan")
     assert learner.check_finite() == "critic.target"
+
+
+def test_ego_encoding_by_hand_and_invariant_to_user_order() -> None:
+    from pfdrl_cli.learn.encoding import encode
+
+    # N = 3 UAVs, M = 4 users: own (0.5, 0.5), others (0, 0) and (1, -1)
+    o = torch.tensor([[0.5, 0.5, 0.0, 0.0, 1.0, -1.0, 0.9, 0.9, 0.4, 0.5, -1.0, -1.0, 0.5, 0.2]])
+    want = [0.5, 0.5, -0.5, -0.5, 0.5, -1.5,  # own, others - own
+            -0.1, 0.0, 0.0, -0.3, 0.4, 0.4, -1.5, -1.5]  # users - own at distances 0.1, 0.3, 0.57, 2.1
+    torch.testing.assert_close(encode(o, N, "ego"), torch.tensor([want]))
+    assert encode(o, N, "raw") is o
+    rng = np.random.default_rng(0)
+    o = torch.as_tensor(rng.uniform(-1, 1, (50, 2 * N + 2 * M)), dtype=torch.float32)
+    users = o[:, 2 * N :].view(50, M, 2)
+    shuffled = torch.cat([o[:, : 2 * N], users[:, torch.as_tensor(rng.permutation(M))].reshape(50, -1)], 1)
+    assert torch.equal(encode(o, N, "ego"), encode(shuffled, N, "ego"))  # users are a set
+    torch.testing.assert_close(encode(o, N, "ego"), hand_ego(o))
+
+
+def test_checkpoints_without_an_encoding_field_load_as_raw() -> None:
+    import json
+
+    a = make(seeds=(0,))
+    sd = a.state_dict()
+    meta = json.loads(sd["meta.config"].numpy().tobytes().decode())
+    del meta["config"]["obs_encoding"]  # a checkpoint from before the field existed
+    sd["meta.config"] = torch.frombuffer(bytearray(json.dumps(meta).encode()), dtype=torch.uint8).clone()
+    assert StackedMaddpg.from_state_dict(sd).config.obs_encoding == "raw"
+
+
+def test_n_step_transitions_by_hand_with_truncation_and_termination() -> None:
+    cfg = LearnerConfig.from_preset("smoke", n_step=3, gamma=0.5, hidden=(8,))
+    learner = StackedMaddpg(cfg, OBS_INDEX, S, seeds=(0,))
+    T = 5  # one 5-slot episode, 1 run, 2 envs; env 1 terminates at slot 1
+    states = [np.full((1, 2, S), float(t)) for t in range(T + 1)]
+    rewards = [np.full((1, 2, N), 10.0**t) for t in range(T)]  # 1, 10, 100, 1000, 10000
+    for t in range(T):
+        term = np.array([[False, t == 1]])
+        learner.observe(states[t], np.full((1, 2, N, 2), t / 10), rewards[t], states[t + 1], term,
+                        np.full((1, 2), t == T - 1))
+    b = learner.buffer
+    assert len(b) == 2 * T and not learner._window  # every slot stored once, nothing pending
+    got = {(int(b.data["state"][0, i, 0]), e): i for i in range(2 * T) for e in (0, 1) if i % 2 == e}
+    g = 0.5
+    for t in range(T):
+        k = min(3, T - t)  # the last two slots' windows are cut by the time limit
+        i = got[(t, 0)]
+        assert b.data["steps"][0, i] == k and b.data["terminated"][0, i] == 0
+        assert b.data["next_state"][0, i, 0] == t + k  # bootstraps from s_{t+k}, also when truncated
+        want = sum(g**j * 10.0 ** (t + j) for j in range(k))
+        np.testing.assert_allclose(b.data["reward"][0, i].numpy(), want, rtol=1e-6)
+        assert torch.all(b.data["action"][0, i] == torch.tensor(t / 10, dtype=torch.float32))
+        i = got[(t, 1)]  # env 1: rewards after its termination at slot 1 do not count
+        want1 = sum(g**j * 10.0 ** (t + j) for j in range(k) if t + j <= 1) if t <= 1 else want
+        np.testing.assert_allclose(b.data["reward"][0, i].numpy(), want1, rtol=1e-6)
+        assert b.data["terminated"][0, i] == (1.0 if t <= 1 else 0.0)
+
+
+def test_n_step_target_discounts_by_the_stored_horizon() -> None:
+    learner = make(n_step=3, fill=0)
+    rng = np.random.default_rng(7)
+    learner.buffer.add(rng.uniform(-1, 1, (1, 300, S)), rng.uniform(-1, 1, (1, 300, N, 2)),
+                       rng.normal(size=(1, 300, N)), rng.uniform(-1, 1, (1, 300, S)),
+                       rng.uniform(size=(1, 300)) < 0.1, rng.integers(1, 4, (1, 300)))
+    batch, x = sample(learner)
+    sd = learner.state_dict()
+    g = learner.config.gamma
+    idx = torch.as_tensor(OBS_INDEX)
+    s2, term, steps = batch.next_state[0], batch.terminated[0], batch.steps[0]
+    a2 = [torch.tanh(mlp(layer_params(sd, "actor.target", 0, j), s2[:, idx[j]])) for j in range(N)]
+    for n in range(N):
+        q2 = mlp(layer_params(sd, "critic.target", 0, n), torch.cat([s2, *a2], 1))[:, 0]
+        want = batch.reward[0, :, n] + g**steps * (1 - term) * q2
+        torch.testing.assert_close(x["y"][n], want, rtol=1e-5, atol=1e-6)
+    assert len(set(steps.tolist())) == 3
+
+
+def test_shared_init_gives_every_agent_of_a_run_the_same_networks() -> None:
+    shared = make(seeds=(0, 1), fill=0)
+    indep = make(seeds=(0, 1), fill=0, agent_init="independent")
+    for flat in (shared.theta.flat, shared.mu.flat, shared.theta_target, shared.mu_target):
+        rows = flat.view(2, N, -1)
+        assert all(torch.equal(rows[r, n], rows[r, 0]) for r in range(2) for n in range(N))
+        assert not torch.equal(rows[0, 0], rows[1, 0])  # runs still differ by seed
+    torch.testing.assert_close(shared.fedavg(shared.theta.flat), shared.theta.flat)  # FedAvg of a common init: itself
+    rows = indep.theta.flat.view(2, N, -1)
+    assert not torch.equal(rows[0, 0], rows[0, 1])
+    alone = make(seeds=(1,), fill=0)
+    assert torch.equal(alone.theta.flat, shared.theta.flat.view(2, N, -1)[1])  # run 1's init alone or stacked

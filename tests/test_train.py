@@ -230,3 +230,20 @@ def test_trained_shielded_policy_beats_random_and_matches_hover_without_violatio
     assert res["violations"] == 0.0
     assert res["mean_return"] > res["against"]["random"]["mean_return"] + 10.0
     assert res["mean_return"] > res["against"]["hover"]["mean_return"] - 0.5  # smoke: 20 slots leave little to gain
+
+
+def test_buffer_holds_the_actor_action_and_the_log_the_shielded_one(tmp_path: Path, capsys):
+    # The critic is queried at pi(o) (eqs 9 and 11), so it is trained on the actor's action; the
+    # shield is part of the environment and the log records what was executed.
+    from safetensors.numpy import load_file
+
+    out = tmp_path / "run"
+    assert _train(capsys, "--episodes", "2", "--checkpoint-every", "0", "--out", str(out))[0] == 0
+    buf = load_file(str(out / "resume.safetensors"))["buffer.action"][0]  # [C, N, 2], ring order
+    log = open_log(out)
+    logged = np.concatenate([log.steps(k, raw=True)["action"] for k in range(2)])
+    assert buf.shape == logged.shape
+    assert np.all(np.linalg.norm(logged, axis=-1) <= 1 + 1e-6)  # the shield's output is in the unit disc
+    assert np.any(np.linalg.norm(buf, axis=-1) > 1.01)  # the actor's (uniform warm-up) actions are not
+    same = np.all(buf == logged, axis=-1)
+    assert 0.3 < same.mean() < 1.0  # equal wherever the shield let the action through

@@ -225,7 +225,9 @@ def _resume_spec(run_dir: Path, episodes: int | None, record: str, device: str):
     log = open_log(run_dir)
     meta = log.metadata
     config = meta["config"]
-    learner = LearnerConfig.from_dict({**config["learner"], "device": device})
+    from pfdrl_cli.learn.config import LEGACY_DEFAULTS
+
+    learner = LearnerConfig.from_dict({**LEGACY_DEFAULTS, **config["learner"], "device": device})
     train_cfg = config["train"]
     total = int(train_cfg["episodes"]) if episodes is None else episodes
     return TrainSpec(scenario=log.scenario, learner=learner, episodes=total, seeds=(int(meta["seed"]),),

@@ -1,7 +1,8 @@
 """Replay buffer of R runs: preallocated float32 rings holding the global state once.
 
 Layout (R runs, capacity C, state_dim S, N agents):
-    state [R, C, S], action [R, C, N, 2], reward [R, C, N], next_state [R, C, S], terminated [R, C].
+    state [R, C, S], action [R, C, N, 2], reward [R, C, N], next_state [R, C, S], terminated [R, C],
+    steps [R, C] (slots between state and next_state: 1, or up to n for n-step returns).
 Observations are never stored: o_n = s[obs_index[n]] is gathered at sample time. All runs
 advance together (each `add` writes E transitions to every run), so `ptr`/`size` are shared.
 
@@ -61,17 +62,19 @@ class Batch:
     reward: torch.Tensor  # [R, B, N]
     next_state: torch.Tensor  # [R, B, S]
     terminated: torch.Tensor  # [R, B] float32 in {0, 1}
+    steps: torch.Tensor  # [R, B] float32: k of the k-step return in `reward` (1 for 1-step)
 
 
 class ReplayBuffer:
-    FIELDS = ("state", "action", "reward", "next_state", "terminated")
+    FIELDS = ("state", "action", "reward", "next_state", "terminated", "steps")
 
     def __init__(self, runs: int, capacity: int, state_dim: int, num_agents: int,
                  device: str | torch.device = "cpu") -> None:
         R, C, S, N = runs, capacity, state_dim, num_agents
         self.runs, self.capacity, self.state_dim, self.num_agents = R, C, S, N
         self.device = torch.device(device)
-        self.shapes = {"state": (S,), "action": (N, 2), "reward": (N,), "next_state": (S,), "terminated": ()}
+        self.shapes = {"state": (S,), "action": (N, 2), "reward": (N,), "next_state": (S,), "terminated": (),
+                       "steps": ()}
         self.data = {k: torch.zeros((R, C) + shp, dtype=torch.float32, device=self.device)
                      for k, shp in self.shapes.items()}
         self.ptr = 0  # next write position
@@ -83,10 +86,12 @@ class ReplayBuffer:
 
     def add(self, state: np.ndarray | torch.Tensor, action: np.ndarray | torch.Tensor,
             reward: np.ndarray | torch.Tensor, next_state: np.ndarray | torch.Tensor,
-            terminated: np.ndarray | torch.Tensor) -> None:
+            terminated: np.ndarray | torch.Tensor, steps: np.ndarray | torch.Tensor | None = None) -> None:
         """Store E transitions per run: state [R, E, S], action [R, E, N, 2], reward [R, E, N],
-        next_state [R, E, S], terminated [R, E] (bool or float)."""
-        values = dict(zip(self.FIELDS, (state, action, reward, next_state, terminated), strict=True))
+        next_state [R, E, S], terminated [R, E] (bool or float), steps [R, E] (default 1)."""
+        if steps is None:
+            steps = np.ones(np.shape(terminated), dtype=np.float32)
+        values = dict(zip(self.FIELDS, (state, action, reward, next_state, terminated, steps), strict=True))
         E = int(np.shape(terminated)[1]) if np.ndim(terminated) == 2 else -1
         if E < 1 or E > self.capacity:
             raise ValueError(f"terminated must have shape [R={self.runs}, E] with 1 <= E <= capacity, "
@@ -133,5 +138,8 @@ class ReplayBuffer:
         size = int(d[prefix + "size"])
         for k, v in self.data.items():
             v.zero_()
+            if k == "steps" and prefix + k not in d:  # resume files from before n-step: all 1-step
+                v[:, :size] = 1.0
+                continue
             v[:, :size] = d[prefix + k].to(self.device)
         self.ptr, self.size = int(d[prefix + "ptr"]), size

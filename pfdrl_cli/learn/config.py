@@ -18,6 +18,8 @@ ALGOS = ("maddpg", "f-maddpg", "pf-maddpg", "apf-maddpg")
 RHOS = ("uniform", "buffer")
 PERSONALIZE = ("target", "eval")
 SHIELDS = ("map", "off")  # mirrors pfdrl_cli.sim.shield.SHIELDS (no sim import here)
+INITS = ("shared", "independent")
+ENCODINGS = ("raw", "ego")  # mirrors pfdrl_cli.learn.encoding.ENCODINGS (no torch import here)
 
 
 @dataclass(frozen=True)
@@ -26,6 +28,7 @@ class LearnerConfig:
     lr_actor: float = 1e-4  # Adam step for theta_n (eq 11)
     lr_critic: float = 1e-3  # omega in eq 10
     gamma: float = 0.95  # eq 8
+    n_step: int = 1  # k-step TD targets (1 = eq 9 as written)
     tau: float = 0.01  # eqs 12-13
     batch_size: int = 256  # k in eqs 8-11
     buffer_size: int = 100_000  # transitions per run
@@ -44,6 +47,8 @@ class LearnerConfig:
     personalize: str = "target"  # where theta*_n goes: target soft update or eval nets
     apf_lr: float = 0.01  # eta of the adaptive alpha (apf-maddpg)
     alpha_init: float = 0.5  # alpha_n at start (apf-maddpg)
+    agent_init: str = "shared"  # one initial actor / critic per run for all N agents (FedAvg) | one each
+    obs_encoding: str = "raw"  # network input: o_n as is | egocentric, users sorted by distance
     shield: str = "map"  # project actions onto moves that keep 6c-6e (pfdrl_cli/sim/shield.py)
     device: str = "cpu"
 
@@ -69,8 +74,10 @@ class LearnerConfig:
         _choice("rho", self.rho, RHOS)
         _choice("personalize", self.personalize, PERSONALIZE)
         _choice("shield", self.shield, SHIELDS)
+        _choice("obs_encoding", self.obs_encoding, ENCODINGS)
+        _choice("agent_init", self.agent_init, INITS)
         for name in ("lr_actor", "lr_critic", "tau", "batch_size", "buffer_size", "update_every",
-                     "updates_per_step", "aggregate_every", "noise_decay_episodes"):
+                     "updates_per_step", "aggregate_every", "noise_decay_episodes", "n_step"):
             if getattr(self, name) <= 0:
                 _bad(name, getattr(self, name), "> 0")
         for name in ("grad_clip", "actor_reg", "noise_std_start", "noise_std_end", "warmup_steps", "apf_lr"):
@@ -130,6 +137,11 @@ def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
         _bad(name, value, "one of " + ", ".join(allowed))
 
 
+# What a config written before a field existed meant by leaving it out (runs being resumed,
+# checkpoints being loaded): earlier versions trained raw inputs from independent inits.
+LEGACY_DEFAULTS: dict[str, Any] = {"obs_encoding": "raw", "agent_init": "independent", "n_step": 1}
+
+
 # Presets are override dicts on top of the dataclass defaults (docs/learners.md has their cost).
 PRESETS: dict[str, dict[str, Any]] = {
     # Algorithm 1's cadence: after every slot one gradient step, one aggregation, batch 256.
@@ -149,6 +161,8 @@ HELP: dict[str, str] = {
     "lr_actor": "Adam step size of the actors (eq 11).",
     "lr_critic": "Adam step size omega of the critics (eq 10).",
     "gamma": "Discount factor gamma (eq 9), in [0, 1].",
+    "n_step": "TD target horizon: 1 = eq 9; k > 1 sums k discounted rewards before bootstrapping "
+              "(no off-policy correction).",
     "tau": "Soft target-update coefficient tau (eqs 12-13), in (0, 1].",
     "batch_size": "Minibatch size k (eqs 9-11), transitions.",
     "buffer_size": "Replay buffer capacity per run, transitions.",
@@ -167,6 +181,10 @@ HELP: dict[str, str] = {
     "personalize": "Where theta* goes: target (Algorithm 1: the target update) | eval (replaces the eval nets).",
     "apf_lr": "APF-MADDPG step size eta of the learned alpha_n.",
     "alpha_init": "APF-MADDPG initial alpha_n.",
+    "agent_init": "Initial networks: shared (all N agents start from one actor and one critic, FedAvg's "
+                  "common model) | independent (one draw per agent).",
+    "obs_encoding": "Network input encoding of o_n: raw (as the paper) | ego (relative to the UAV, users "
+                    "sorted by distance).",
     "shield": "Action shield: map (keep moves inside the area, out of safe zones, psi apart) | off (the raw actor).",
     "device": "Torch device: cpu | cuda[:K].",
 }

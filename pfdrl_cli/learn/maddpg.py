@@ -25,7 +25,8 @@ import torch
 from pfdrl_cli.errors import DataError
 from pfdrl_cli.learn import nets
 from pfdrl_cli.learn.buffer import Batch, ReplayBuffer, run_keys
-from pfdrl_cli.learn.config import LearnerConfig
+from pfdrl_cli.learn.config import LEGACY_DEFAULTS, LearnerConfig
+from pfdrl_cli.learn.encoding import encode
 
 Tensor = torch.Tensor
 
@@ -46,13 +47,18 @@ class StackedMaddpg:
         self.G, self.state_dim = self.R * self.N, int(state_dim)
         self.device = dev = torch.device(cfg.device)
         self.obs_index = torch.as_tensor(obs_index, dtype=torch.int64, device=dev)
+        # ego: critic n sees the global state through UAV n's encoded view (o_n holds all of s)
+        self.ego = cfg.obs_encoding == "ego"
+        if self.ego and self.obs_dim != self.state_dim:
+            raise ValueError("obs_encoding 'ego' needs o_n to be a permutation of the global state")
         self.actor_layout = nets.Layout((self.obs_dim, *cfg.hidden, 2), self.G)
         self.critic_layout = nets.Layout((self.state_dim + 2 * self.N, *cfg.hidden, 1), self.G)
         # Each run draws its actors then its critics from a generator seeded by its seed only,
         # so run r's init is the same alone or stacked.
         gens = [torch.Generator().manual_seed(seed) for seed in self.seeds]
-        theta = nets.init_flat(self.actor_layout, self.R, gens).to(dev)
-        mu = nets.init_flat(self.critic_layout, self.R, gens).to(dev)
+        shared = cfg.agent_init == "shared"
+        theta = nets.init_flat(self.actor_layout, self.R, gens, shared).to(dev)
+        mu = nets.init_flat(self.critic_layout, self.R, gens, shared).to(dev)
         self.theta = nets.Stack(self.actor_layout, theta)  # actor evaluation nets theta_n
         self.mu = nets.Stack(self.critic_layout, mu, split_first=self.state_dim)  # critic evaluation nets mu_n
         self.theta_target = theta.clone()  # theta'_n
@@ -63,6 +69,7 @@ class StackedMaddpg:
         a0 = cfg.alpha_init if cfg.algo == "apf-maddpg" else cfg.alpha
         self.alpha = torch.full((self.R, self.N), a0, dtype=torch.float32, device=dev)
         self.buffer = ReplayBuffer(self.R, cfg.buffer_size, self.state_dim, self.N, dev)
+        self._window: list[tuple[np.ndarray, ...]] = []  # n-step: the last < n_step slots not yet stored
         self.keys = run_keys(torch.tensor(self.seeds, dtype=torch.int64)).to(dev)
         self.counters = {"updates": 0, "rounds": 0, "aggregations": 0, "samples": 0, "comm_bytes": 0}
         eye = torch.eye(self.N, dtype=torch.bool, device=dev)
@@ -96,7 +103,7 @@ class StackedMaddpg:
                 return extra.astype(np.float32)
         o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         with torch.no_grad():
-            x = o.transpose(1, 2).reshape(self.G, E, self.obs_dim)
+            x = encode(o.transpose(1, 2).reshape(self.G, E, self.obs_dim), N, self.config.obs_encoding)
             a = torch.tanh(nets.forward(nets.views(self.theta.flat, self.actor_layout), x))
             act = a.view(R, N, E, 2).transpose(1, 2).cpu().numpy()
         if noise_std > 0:
@@ -108,9 +115,41 @@ class StackedMaddpg:
         return env_steps < self.config.warmup_steps
 
     def observe(self, state: np.ndarray, action: np.ndarray, reward: np.ndarray,
-                next_state: np.ndarray, terminated: np.ndarray) -> None:
-        """Store E transitions per run (shapes in the module doc); `terminated` is 0 on time limits."""
-        self.buffer.add(state, action, reward, next_state, terminated)
+                next_state: np.ndarray, terminated: np.ndarray, truncated: np.ndarray | None = None) -> None:
+        """Store E transitions per run (shapes in the module doc); `terminated` is 0 on time limits.
+
+        With n_step = k > 1, a transition is stored once its k-slot return is known: (s_t, a_t,
+        sum_{i<k} gamma^i r_{t+i}, s_{t+k}, steps = k), rewards after a termination excluded.
+        `truncated` [R, E] marks the last slot of an episode (the time limit): the window is
+        flushed with shorter returns that bootstrap from the final state (truncation is not
+        termination). The E envs of a batch must end their episodes together; between episodes
+        nothing is pending, so checkpoints taken there hold the learner's whole state.
+        """
+        if self.config.n_step == 1:
+            self.buffer.add(state, action, reward, next_state, terminated)
+            return
+        ends = np.asarray(truncated if truncated is not None else False)
+        if ends.any() and not ends.all():
+            raise ValueError("n-step returns need the envs of a batch to end their episodes together")
+        self._window.append(tuple(np.array(v, dtype=np.float32) for v in (state, action, reward, terminated)))
+        if len(self._window) == self.config.n_step:
+            self._store_oldest(np.asarray(next_state, dtype=np.float32))
+        if ends.any():
+            while self._window:
+                self._store_oldest(np.asarray(next_state, dtype=np.float32))
+
+    def _store_oldest(self, next_state: np.ndarray) -> None:
+        """Store the window's oldest transition with its len(window)-step return."""
+        gamma = self.config.gamma
+        state0, action0 = self._window[0][:2]
+        ret = np.zeros_like(self._window[0][2])  # [R, E, N]
+        alive = np.ones_like(self._window[0][3])  # [R, E]: no termination yet
+        for i, (_, _, reward, terminated) in enumerate(self._window):
+            ret += (gamma ** i) * alive[..., None] * reward
+            alive = alive * (1.0 - terminated)
+        steps = np.full(alive.shape, len(self._window), dtype=np.float32)
+        self.buffer.add(state0, action0, ret, next_state, 1.0 - alive, steps)
+        self._window.pop(0)
 
     def rho(self) -> Tensor:
         """Aggregation weights rho_n [R, N] (eqs 14-15), summing to 1 per run.
@@ -133,13 +172,14 @@ class StackedMaddpg:
         return t.transpose(1, 2).reshape(self.G, t.shape[1], *t.shape[3:])
 
     def _obs(self, state: Tensor) -> Tensor:
-        """o_n = s[obs_index[n]]: [R, B, S] -> [G, B, obs_dim] (a transposed view, fine for bmm).
+        """Actor input encode(o_n), o_n = s[obs_index[n]]: [R, B, S] -> [G, B, obs_dim].
 
         Gathering rows of s^T [R, S, B] copies whole rows; gathering columns of s is ~4x slower.
+        With `raw` the result is a transposed view (fine for bmm).
         """
         R, B = state.shape[:2]
         rows = state.transpose(1, 2).contiguous().index_select(1, self.obs_index.reshape(-1))
-        return rows.view(self.G, self.obs_dim, B).transpose(1, 2)
+        return encode(rows.view(self.G, self.obs_dim, B).transpose(1, 2), self.N, self.config.obs_encoding)
 
     def _split(self, mu: nets.Layers | nets.Stack) -> tuple[nets.Layers, Tensor, Tensor]:
         """(layers, w_0[:S], w_0[S:]) of critic parameters given as layers or a Stack."""
@@ -161,15 +201,21 @@ class StackedMaddpg:
         """Per-agent views of a sampled batch and the eq 9 targets y [G, B]."""
         R, N, B, cfg = self.R, self.N, batch.state.shape[1], self.config
         with torch.no_grad():
+            obs_next = self._obs(batch.next_state)
             a_next = torch.tanh(nets.forward(nets.views(self.theta_target, self.actor_layout),
-                                             self._obs(batch.next_state)))  # a'_j = pi'_j(o'_j)
+                                             obs_next))  # a'_j = pi'_j(o'_j)
             joint_next = self._expand(a_next.view(R, N, B, 2).transpose(1, 2).reshape(R, B, 2 * N))
             mu_t = nets.views(self.mu_target, self.critic_layout)
-            q_next = self._critic_tail(mu_t, self._critic_pre(mu_t, self._expand(batch.next_state), joint_next))
+            state_next = obs_next if self.ego else self._expand(batch.next_state)
+            q_next = self._critic_tail(mu_t, self._critic_pre(mu_t, state_next, joint_next))
             reward = batch.reward.transpose(1, 2).reshape(self.G, B)
             not_done = 1.0 - self._expand(batch.terminated)
-            y = reward + cfg.gamma * not_done * q_next  # eq 9 (bootstraps through time limits)
-        return {"obs": self._obs(batch.state), "state": self._expand(batch.state),
+            if cfg.n_step == 1:
+                y = reward + cfg.gamma * not_done * q_next  # eq 9 (bootstraps through time limits)
+            else:  # k-step target: the stored reward is already sum_{i<k} gamma^i r_{t+i}
+                y = reward + torch.pow(cfg.gamma, self._expand(batch.steps)) * not_done * q_next
+        obs = self._obs(batch.state)
+        return {"obs": obs, "state": obs if self.ego else self._expand(batch.state),
                 "joint_action": self._expand(batch.action.reshape(R, B, 2 * N)),
                 "own_action": self._per_agent(batch.action), "y": y}
 
@@ -382,7 +428,7 @@ class StackedMaddpg:
         """Rebuild a learner (config, sizes, seeds) from a state dict alone and load it."""
         try:
             meta = json.loads(sd["meta.config"].numpy().tobytes().decode())
-            cfg_d = meta["config"] if device is None else {**meta["config"], "device": device}
+            cfg_d = checkpoint_config(sd) if device is None else {**checkpoint_config(sd), "device": device}
             learner = cls(LearnerConfig.from_dict(cfg_d), sd["meta.obs_index"].numpy(), meta["state_dim"],
                           sd["meta.seeds"].tolist())
         except (KeyError, ValueError) as e:
@@ -418,14 +464,27 @@ def greedy_policy(source: StackedMaddpg | Mapping[str, Tensor], run: int = 0
     except (KeyError, IndexError, ValueError) as e:
         raise DataError(f"no actor for run {run} in this checkpoint: {e}") from e
     N, obs_dim = layers[0][0].shape[:2]
+    encoding = checkpoint_config(sd).get("obs_encoding", "raw")
 
     def policy(obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs)
         if obs.ndim != 3 or obs.shape[1:] != (N, obs_dim):
             raise ValueError(f"obs must have shape [E, N={N}, obs_dim={obs_dim}], got {list(obs.shape)}")
         with torch.no_grad():
-            x = torch.as_tensor(obs, dtype=torch.float32).transpose(0, 1)  # [N, E, obs_dim]
+            x = encode(torch.as_tensor(obs, dtype=torch.float32).transpose(0, 1), N, encoding)  # [N, E, obs_dim]
             a = torch.tanh(nets.forward(layers, x)).transpose(0, 1)
         return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32)
 
     return policy
+
+
+def checkpoint_config(sd: Mapping[str, Tensor]) -> dict[str, Any]:
+    """The LearnerConfig dict stored in a state dict, with fields older checkpoints predate.
+
+    Fields missing from older checkpoints take `LEGACY_DEFAULTS` (what those versions did).
+    """
+    try:
+        meta = json.loads(sd["meta.config"].numpy().tobytes().decode())
+    except (KeyError, ValueError) as e:
+        raise DataError(f"not a pfdrl learner checkpoint: {e}") from e
+    return {**LEGACY_DEFAULTS, **meta["config"]}

@@ -95,20 +95,23 @@ def backward(loss: torch.Tensor, stacks: Sequence[Stack]) -> None:
         d.copy_(g)
 
 
-def init_flat(layout: Layout, runs: int, generators: Sequence[torch.Generator]) -> torch.Tensor:
+def init_flat(layout: Layout, runs: int, generators: Sequence[torch.Generator], shared: bool = False) -> torch.Tensor:
     """Parameters [G, P] of R runs x N = G / R nets, initialised like nn.Linear's default.
 
     Kaiming-uniform with a = sqrt(5): weights and biases of a layer with fan_in k are
     U(-1/sqrt(k), 1/sqrt(k)). Run r draws, per layer, weights [N, out, in] then biases [N, out]
-    from `generators[r]` only, so its init does not depend on the other runs.
+    from `generators[r]` only, so its init does not depend on the other runs. `shared` draws one
+    net per run ([1, out, in], [1, out]) and gives it to all N agents: FedAvg's common initial
+    model (McMahan et al. 2017), without which a parameter average mixes unrelated networks.
     """
     N = layout.count // runs
+    k = 1 if shared else N
     flat = torch.zeros(layout.count, layout.row)
     for r, g in enumerate(generators):
         for (w, b), fan_in, fan_out in zip(views(flat, layout), layout.sizes[:-1], layout.sizes[1:], strict=True):
             bound = 1.0 / math.sqrt(fan_in)
-            w[r * N : (r + 1) * N] = (torch.rand(N, fan_out, fan_in, generator=g) * (2 * bound) - bound).transpose(1, 2)
-            b[r * N : (r + 1) * N, 0] = torch.rand(N, fan_out, generator=g) * (2 * bound) - bound
+            w[r * N : (r + 1) * N] = (torch.rand(k, fan_out, fan_in, generator=g) * (2 * bound) - bound).transpose(1, 2)
+            b[r * N : (r + 1) * N, 0] = torch.rand(k, fan_out, generator=g) * (2 * bound) - bound
     return flat
 
 

@@ -1,0 +1,34 @@
+"""Network input encodings of the paper's observation o_n = (P_n, P_-n, U) (section III-A-1).
+
+`raw` feeds o_n as it is (normalised coordinates, users in index order). `ego` re-expresses the
+same numbers from UAV n's point of view: its own position, the other UAVs relative to it, and
+the users relative to it **sorted by distance**. It is a fixed function of o_n (no parameters,
+same size), so the MDP, the observation and the logs do not change; what changes is what the
+networks have to learn. Users are exchangeable (nothing in eqs 1-7 depends on a user's index),
+so sorting only removes an arbitrary order: with `raw`, "where are my nearest users" has to be
+learned separately for each of the M input slots; with `ego` it is the first few inputs.
+docs/learners.md has the measurement that motivated it.
+"""
+
+from __future__ import annotations
+
+import torch
+
+ENCODINGS = ("raw", "ego")  # mirrored in LearnerConfig (which imports no torch)
+
+
+def encode(o: torch.Tensor, num_uavs: int, kind: str) -> torch.Tensor:
+    """o [..., obs_dim] (layout of physics.observation_index) -> network input [..., obs_dim].
+
+    ego: [own xy (2), others - own (2 (N-1), UAV order kept), users - own (2 M, nearest first)].
+    Ties in distance keep index order (stable sort), so the encoding is deterministic.
+    """
+    if kind == "raw":
+        return o
+    n2 = 2 * num_uavs
+    own = o[..., :2]
+    others = o[..., 2:n2].unflatten(-1, (num_uavs - 1, 2)) - own.unsqueeze(-2)
+    users = o[..., n2:].unflatten(-1, (-1, 2)) - own.unsqueeze(-2)  # [..., M, 2]
+    order = users.pow(2).sum(-1).argsort(dim=-1, stable=True)  # [..., M]
+    users = users.gather(-2, order.unsqueeze(-1).expand(users.shape))
+    return torch.cat([own, others.flatten(-2), users.flatten(-2)], dim=-1)
