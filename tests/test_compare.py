@@ -130,7 +130,13 @@ def test_alpha_sweep_counts_the_default_pf_run_as_alpha_07_and_local_gains_are_p
 def test_bad_compare_values_exit_2(tmp_path: Path, capsys):
     for args, needle in ((["--users", "30,x"], "'x' is not an integer"), (["--alphas", "0.5,1.5"], "--alphas"),
                          (["--algos", "maddpg,dqn"], "unknown algorithm 'dqn'"), (["--backend", "spark"], "--backend"),
-                         (["--from", str(tmp_path / "none")], "no such file")):
+                         (["--from", str(tmp_path / "none")], "no such file"),
+                         (["--learner", "gama=0.9"], "'gama' is not a learner option"),
+                         (["--learner", "algo=maddpg"], "'algo' is set by its own flag"),
+                         (["--learner", "gamma"], "is not KEY=VALUE"),
+                         (["--learner", "gamma=high"], "--learner gamma: 'high' is not a number"),
+                         (["--learner", "gamma=1.5"], "--learner gamma must be in [0, 1]"),
+                         (["--learner", "obs_encoding=pixels"], "--learner obs_encoding must be one of raw, ego")):
         assert main(["compare", *args, "--out", str(tmp_path / "o")]) == 2
         err = capsys.readouterr().err
         assert needle in err and len(err.strip().splitlines()) == 1
@@ -144,3 +150,19 @@ def test_tiny_compare_on_a_local_ray_instance(tmp_path: Path, capsys):
     report = json.loads(capsys.readouterr().out)
     assert set(report["scenarios"]["smoke"]["algorithms"]) == {"maddpg", "f-maddpg", "pf-maddpg"}
     assert len(list(out.rglob("results.json"))) == 6
+
+
+def test_learner_options_reach_every_run_and_an_out_keeps_its_options(tmp_path: Path, capsys):
+    out = tmp_path / "cmp"
+    base = [*TINY[:-1], "maddpg", "--seeds", "1", "--jobs", "1", "--no-figures", "--out", str(out)]
+    assert main([*base, "--learner", "gamma=0.9", "--learner", "hidden=8,8", "--json"]) == 0
+    capsys.readouterr()
+    from pfdrl_cli.record import open_log
+
+    cfg = open_log(out / "smoke" / "maddpg" / "s0").metadata["config"]["learner"]
+    assert cfg["gamma"] == 0.9 and list(cfg["hidden"]) == [8, 8] and cfg["algo"] == "maddpg"
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    assert main([*base, "--learner", "gamma=0.8"]) == 2  # different options into the same --out
+    err = capsys.readouterr().err
+    assert "use another --out" in err and len(err.strip().splitlines()) == 1
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == before  # nothing touched

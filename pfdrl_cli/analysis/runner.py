@@ -34,6 +34,7 @@ class Task:
     record: str
     checkpoint_every: int
     personalize: str | None = None
+    learner: tuple[tuple[str, Any], ...] = ()  # LearnerConfig overrides (--learner KEY=VALUE), validated
 
 
 def cell_state(cell: Cell, out: Path) -> str:
@@ -54,7 +55,8 @@ def cell_state(cell: Cell, out: Path) -> str:
 
 
 def plan_tasks(cells: list[Cell], out: Path, *, batch_runs: bool, jobs: int, command: str, num_envs: int,
-               record: str, checkpoint_every: int, personalize: str | None) -> tuple[list[Task], list[Cell]]:
+               record: str, checkpoint_every: int, personalize: str | None,
+               learner: tuple[tuple[str, Any], ...] = ()) -> tuple[list[Task], list[Cell]]:
     """Tasks to run and the cells that are already done."""
     done: list[Cell] = []
     resume: list[Cell] = []
@@ -63,7 +65,7 @@ def plan_tasks(cells: list[Cell], out: Path, *, batch_runs: bool, jobs: int, com
         {"done": done, "resume": resume, "fresh": fresh}[cell_state(c, out)].append(c)
     threads = max(1, (os.cpu_count() or 1) // max(jobs, 1))
     common = dict(out=str(out), threads=threads, command=command, num_envs=num_envs, record=record,
-                  checkpoint_every=checkpoint_every, personalize=personalize)
+                  checkpoint_every=checkpoint_every, personalize=personalize, learner=learner)
     tasks = [Task(cells=(c,), resume=True, **common) for c in resume]  # type: ignore[arg-type]
     if batch_runs:
         groups: dict[tuple[Any, ...], list[Cell]] = {}
@@ -105,7 +107,8 @@ def _train_cells(task: Task, out: Path) -> None:
                 shutil.rmtree(d)
             d.mkdir(parents=True)
     sc = load_scenario(first.scenario, num_users=first.users, heterogeneity=first.heterogeneity)
-    cfg = LearnerConfig.from_preset(first.preset, algo=first.algo, alpha=first.alpha, personalize=task.personalize)
+    cfg = LearnerConfig.from_preset(first.preset, **dict(task.learner), algo=first.algo, alpha=first.alpha,
+                                    personalize=task.personalize)
     spec = TrainSpec(scenario=sc, learner=cfg, episodes=first.episodes, seeds=tuple(c.seed for c in task.cells),
                      run_dirs=dirs, num_envs=task.num_envs, record=task.record,
                      checkpoint_every=task.checkpoint_every, command=task.command, preset=first.preset,

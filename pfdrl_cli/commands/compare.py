@@ -43,6 +43,10 @@ def command(
     heterogeneity: str = typer.Option(None, "--heterogeneity", help="Heterogeneity levels in [0, 1] to sweep."),
     scenario: str = typer.Option(None, "--scenario", help="Scenario preset or .toml (default paper-30 / paper-45)."),
     personalize: str = typer.Option(None, "--personalize", help="PF-MADDPG reading: target (Algorithm 1) | eval."),
+    learner: list[str] = typer.Option(None, "--learner", help="A learner option for every run, KEY=VALUE with "
+                                      "pfdrl train's names (gamma=0.99, obs_encoding=ego, hidden=128,128). "
+                                      "Repeatable."),
+    device: str = typer.Option("cpu", "--device", help="Torch device of the learners: cpu | cuda[:K]."),
     out: Path = typer.Option(None, "--out", help="Output directory for runs and report [default: runs/compare-<UTC>]."),
     jobs: int = typer.Option(None, "--jobs", help="Worker processes (or Ray tasks in flight) [default: CPU cores]."),
     backend: str = typer.Option("local", "--backend", help="local (process pool) | ray."),
@@ -107,16 +111,18 @@ def command(
         _check_record(record)
         if personalize is not None and personalize not in ("target", "eval"):
             raise UsageError(f"--personalize: '{personalize}' is not target or eval")
+        overrides = _learner_overrides(learner or [], device, preset)
         scenarios = _scenarios(scenario, user_list, het_list)
         out_dir = out or Path("runs") / time.strftime("compare-%Y%m%dT%H%M%SZ", time.gmtime())
         if out_dir.exists() and not out_dir.is_dir():
             raise UsageError(f"--out {out_dir}: is a file, expected a directory")
         cells = expand_grid(scenarios=scenarios, algos=algo_list, seeds=seed_values, alphas=alpha_list,
                             episodes=episodes, preset=preset)
-        out_dir.mkdir(parents=True, exist_ok=True)
+        _check_same_options(out_dir, {"learner": dict(overrides), "personalize": personalize})
         failed = _run_grid(cells, out_dir, jobs=jobs, backend=backend, address=address,
                            batch=batch_runs == "auto", command=command_line, envs=envs, record=record,
-                           checkpoint_every=checkpoint_every, personalize=personalize, quiet=json_out)
+                           checkpoint_every=checkpoint_every, personalize=personalize, learner=overrides,
+                           quiet=json_out)
         files = [c.run_dir(out_dir) / "results.json" for c in cells if (c.run_dir(out_dir) / "results.json").is_file()]
         if not files:
             raise RunFailure(f"every run failed; first error: {failed[0]['error'] if failed else 'unknown'}")
@@ -136,6 +142,70 @@ def command(
     if failed:
         raise RunFailure(f"{len(failed)} run(s) failed, e.g. {failed[0]['cell']['algo']} seed "
                          f"{failed[0]['cell']['seed']}: {failed[0]['error']}")
+
+
+OPTIONS_FILE = "compare-options.json"
+_GRID_KEYS = ("algo", "alpha", "personalize")  # set per cell or by their own flags
+
+
+def _learner_overrides(items: list[str], device: str, preset: str) -> tuple[tuple[str, Any], ...]:
+    """--learner KEY=VALUE items (and --device) -> validated LearnerConfig overrides, sorted by key."""
+    import dataclasses
+
+    from pfdrl_cli.commands.train import _check_device
+    from pfdrl_cli.learn.config import LearnerConfig
+
+    kinds = {f.name: str(f.type) for f in dataclasses.fields(LearnerConfig)}
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or not raw.strip():
+            raise UsageError(f"--learner: '{item}' is not KEY=VALUE (e.g. gamma=0.99)")
+        if key not in kinds or key in _GRID_KEYS or key == "device":
+            what = "is set by its own flag" if key in kinds else "is not a learner option"
+            raise UsageError(f"--learner: '{key}' {what} (options: "
+                             f"{', '.join(k for k in kinds if k not in _GRID_KEYS and k != 'device')})")
+        out[key] = _coerce(key, raw.strip(), kinds[key])
+    _check_device(device)
+    if device != "cpu":
+        out["device"] = device
+    try:
+        LearnerConfig.from_preset(preset, **out)  # validated once, here
+    except UsageError as e:
+        raise UsageError(str(e).replace("learner option ", "--learner ")) from None
+    return tuple(sorted(out.items()))
+
+
+def _coerce(key: str, raw: str, kind: str) -> Any:
+    try:
+        if kind == "int":
+            return int(raw)
+        if kind == "float":
+            return float(raw)
+    except ValueError:
+        raise UsageError(f"--learner {key}: '{raw}' is not {'an integer' if kind == 'int' else 'a number'}") from None
+    if key == "hidden":
+        return tuple(parse_int_list(raw, "--learner hidden", minimum=1))
+    return raw
+
+
+def _check_same_options(out: Path, options: dict[str, Any]) -> None:
+    """Refuse to mix runs of different learner options in one --out (finished runs are skipped)."""
+    import json
+
+    path = out / OPTIONS_FILE
+    if path.is_file():
+        try:
+            before = json.loads(path.read_text())
+        except (OSError, ValueError):
+            before = None
+        if before is not None and before != json.loads(json.dumps(options)):
+            raise UsageError(f"--out {out}: its runs were trained with {json.dumps(before)}, not "
+                             f"{json.dumps(options)}; use another --out")
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(options, indent=1) + "\n")
 
 
 def _scenarios(scenario: str | None, users: list[int] | None,
@@ -158,7 +228,7 @@ def _scenarios(scenario: str | None, users: list[int] | None,
 
 def _run_grid(cells: list[Any], out: Path, *, jobs: int, backend: str, address: str | None, batch: bool,
               command: str, envs: int, record: str, checkpoint_every: int, personalize: str | None,
-              quiet: bool) -> list[dict[str, Any]]:
+              learner: tuple[tuple[str, Any], ...], quiet: bool) -> list[dict[str, Any]]:
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -171,7 +241,8 @@ def _run_grid(cells: list[Any], out: Path, *, jobs: int, backend: str, address: 
     from pfdrl_cli.analysis.runner import execute, plan_tasks
 
     tasks, done = plan_tasks(cells, out, batch_runs=batch, jobs=jobs, command=command, num_envs=envs,
-                             record=record, checkpoint_every=checkpoint_every, personalize=personalize)
+                             record=record, checkpoint_every=checkpoint_every, personalize=personalize,
+                             learner=learner)
     failed: list[dict[str, Any]] = []
     with Progress(TextColumn("[bold]runs"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[stats]}"),
                   TimeElapsedColumn(), TimeRemainingColumn(), console=stderr,
