@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+import pytest
 import torch
 
 from pfdrl_cli.learn import LearnerConfig, StackedMaddpg, greedy_policy
@@ -49,3 +50,42 @@ def test_pf_maddpg_learns_on_smoke() -> None:
     assert len(metrics) > 100 and all(np.isfinite(m["critic_loss"]).all() for m in metrics)
     assert final > initial + 5.0, (initial, final)
     assert final > random + 5.0, (random, final)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["maddpg", "f-maddpg", "pf-maddpg"])
+def test_trained_critics_predict_the_return_the_greedy_policy_earns(algo: str, tmp_path) -> None:
+    """Q_n(s_t, pi(o_t)) against the discounted return G_t actually earned (TD3's overestimation
+    check). Critics trained on shielded actions, or mixed from unrelated inits, missed by 3-190x
+    at paper-45 (docs/learners.md); right ones are within a few percent there."""
+    from safetensors.torch import load_file
+
+    from pfdrl_cli.cli import main
+    from pfdrl_cli.sim.shield import shield_actions
+
+    out = tmp_path / "run"
+    assert main(["train", "--scenario", "smoke", "--preset", "smoke", "--algo", algo, "--episodes", "600",
+                 "--checkpoint-every", "0", "--record", "summary", "--out", str(out)]) == 0
+    learner = StackedMaddpg.from_state_dict(load_file(out / "resume.safetensors"))
+    long = load_scenario("smoke", episode_slots=120)  # G_t for t < 20 then sees ~100 slots (0.95^100 ~ 0.006)
+    env = UavMecEnv(long, num_envs=16)
+    obs = env.reset(np.arange(5000, 5016))
+    states, actions, rewards = [], [], []
+    for _ in range(long.episode_slots):
+        states.append(env.state())
+        a = learner.act(obs[None])[0]
+        actions.append(a)
+        obs, r, _, _ = env.step(shield_actions(env.uav_xy, a, long))
+        rewards.append(r)
+    g, acc = np.zeros((20, 16, SC.num_uavs)), np.zeros((16, SC.num_uavs))
+    for t in range(long.episode_slots - 1, -1, -1):
+        acc = rewards[t] + learner.config.gamma * acc
+        if t < 20:
+            g[t] = acc
+    s = torch.as_tensor(np.array(states[:20]), dtype=torch.float32).reshape(1, -1, learner.state_dim)
+    a = torch.as_tensor(np.array(actions[:20]), dtype=torch.float32).reshape(1, -1, 2 * SC.num_uavs)
+    with torch.no_grad():
+        q = learner._critic_tail(learner.mu.layers, learner._critic_pre(learner.mu, learner._expand(s),
+                                                                          learner._expand(a)))
+    ratio = float(q.mean() / g.mean())
+    assert 0.75 < ratio < 1.3, (algo, float(q.mean()), float(g.mean()))
