@@ -174,6 +174,7 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
             noise_std = cfg.noise_std(first)
             seeds = np.concatenate([r.next_env_seeds(E) for r in runs])
             obs = env.reset(env_seeds=seeds)
+            learner.begin_episode()
             state = env.state()
             for r, b in zip(runs, buffers, strict=True):
                 sl = slice(r.index * E, (r.index + 1) * E)

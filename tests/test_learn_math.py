@@ -388,3 +388,20 @@ def test_shared_init_gives_every_agent_of_a_run_the_same_networks() -> None:
     assert not torch.equal(rows[0, 0], rows[0, 1])
     alone = make(seeds=(1,), fill=0)
     assert torch.equal(alone.theta.flat, shared.theta.flat.view(2, N, -1)[1])  # run 1's init alone or stacked
+
+
+def test_correlated_noise_is_ar1_with_the_same_std_and_white_when_rho_is_zero() -> None:
+    obs = np.zeros((1, 4000, N, 2 * N + 2 * M))
+    white = make(fill=0)
+    a = white.act(obs, 0.2, np.random.default_rng(5))
+    b = make(fill=0, noise_corr=0.0).act(obs, 0.2, np.random.default_rng(5))
+    assert np.array_equal(a, b)
+    corr = make(fill=0, noise_corr=0.9)
+    mean = corr.act(obs, 0.0)  # the deterministic action; noise = act - mean (away from the clip)
+    draws = [corr.act(obs, 0.05, np.random.default_rng(k)) - mean for k in range(30)]
+    n = np.stack(draws)  # [T, 1, E, N, 2]
+    rho_hat = np.corrcoef(n[10:-1].ravel(), n[11:].ravel())[0, 1]
+    assert abs(rho_hat - 0.9) < 0.02 and abs(n[10:].std() - 0.05) < 0.002
+    corr.begin_episode()
+    fresh = corr.act(obs, 0.05, np.random.default_rng(0)) - mean
+    assert abs(np.corrcoef(fresh.ravel(), n[-1].ravel())[0, 1]) < 0.05  # restarted

@@ -38,6 +38,7 @@ class LearnerConfig:
     noise_std_start: float = 0.3  # Gaussian exploration noise, linear decay per episode
     noise_std_end: float = 0.05
     noise_decay_episodes: int = 300
+    noise_corr: float = 0.0  # AR(1) correlation of the noise from slot to slot (0: white, as before)
     warmup_steps: int = 1000  # env steps of uniform random actions before learning
     update_every: int = 8  # env steps between update rounds
     updates_per_step: int = 4  # gradient steps per update round
@@ -83,6 +84,8 @@ class LearnerConfig:
         for name in ("grad_clip", "actor_reg", "noise_std_start", "noise_std_end", "warmup_steps", "apf_lr"):
             if getattr(self, name) < 0:
                 _bad(name, getattr(self, name), ">= 0")
+        if not 0.0 <= self.noise_corr < 1.0:
+            _bad("noise_corr", self.noise_corr, "in [0, 1)")
         for name in ("gamma", "tau", "alpha", "alpha_init"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 _bad(name, getattr(self, name), "in [0, 1]")
@@ -172,6 +175,8 @@ HELP: dict[str, str] = {
     "noise_std_start": "Gaussian exploration noise std at episode 0 (action units).",
     "noise_std_end": "Exploration noise std after the decay.",
     "noise_decay_episodes": "Episodes of linear noise decay.",
+    "noise_corr": "Slot-to-slot correlation rho of the exploration noise, in [0, 1): AR(1) "
+                  "n_t = rho n_(t-1) + sqrt(1 - rho^2) eps_t, same std; 0 = white.",
     "warmup_steps": "Env steps of uniform random actions before learning starts.",
     "update_every": "Env steps between update rounds.",
     "updates_per_step": "Gradient steps per update round.",

@@ -70,6 +70,7 @@ class StackedMaddpg:
         self.alpha = torch.full((self.R, self.N), a0, dtype=torch.float32, device=dev)
         self.buffer = ReplayBuffer(self.R, cfg.buffer_size, self.state_dim, self.N, dev)
         self._window: list[tuple[np.ndarray, ...]] = []  # n-step: the last < n_step slots not yet stored
+        self._noise: np.ndarray | None = None  # AR(1) exploration noise state [R, E, N, 2]
         self.keys = run_keys(torch.tensor(self.seeds, dtype=torch.int64)).to(dev)
         self.counters = {"updates": 0, "rounds": 0, "aggregations": 0, "samples": 0, "comm_bytes": 0}
         eye = torch.eye(self.N, dtype=torch.bool, device=dev)
@@ -83,7 +84,10 @@ class StackedMaddpg:
 
         pi_n(o_n) plus N(0, noise_std^2) noise drawn from `generator` (one Generator for all
         runs, or a sequence of R, one per run), clipped to [-1, 1]; deterministic when
-        noise_std == 0. `uniform=True` returns U(-1, 1) actions instead (warmup).
+        noise_std == 0. `uniform=True` returns U(-1, 1) actions instead (warmup). With
+        `noise_corr` = rho > 0 the noise is AR(1) over calls, n_t = rho n_(t-1) + sqrt(1 - rho^2)
+        eps_t (marginal std noise_std, correlation time 1 / (1 - rho) slots), restarted by
+        `begin_episode`.
         """
         R, N = self.R, self.N
         obs = np.asarray(obs)
@@ -101,6 +105,12 @@ class StackedMaddpg:
                 extra = np.stack([draw(g, (E, N, 2)) for g in generator])
             if uniform:
                 return extra.astype(np.float32)
+            rho = self.config.noise_corr
+            if rho > 0:
+                if self._noise is None or self._noise.shape != extra.shape:
+                    self._noise = np.zeros_like(extra)
+                self._noise = rho * self._noise + np.sqrt(1.0 - rho * rho) * extra
+                extra = self._noise
         o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         with torch.no_grad():
             x = encode(o.transpose(1, 2).reshape(self.G, E, self.obs_dim), N, self.config.obs_encoding)
@@ -109,6 +119,10 @@ class StackedMaddpg:
         if noise_std > 0:
             act = act + extra
         return np.clip(act, -1.0, 1.0).astype(np.float32)
+
+    def begin_episode(self) -> None:
+        """Restart the AR(1) exploration noise (a new episode starts from white noise)."""
+        self._noise = None
 
     def warming_up(self, env_steps: int) -> bool:
         """True while actions should be uniform random (before `warmup_steps` env steps)."""
