@@ -6,8 +6,8 @@ Ctrl-C or SIGTERM finishes the episode in flight, writes a checkpoint and prints
 The default budget (300 episodes, --preset cpu) takes about 3.5 minutes on 2 CPU cores at
 paper-45 (~0.7 s per 200-slot episode; --preset paper ~1.1 s), 4-5 minutes on a busy machine.
 Actions pass the map shield by default (--shield off for the raw actor). At paper-45 the default
-run beats hover (183 vs 179) with no constraint violations but not the nearest heuristic (192);
-docs/learners.md has the measurements.
+run ends level with hover (about 179 vs 180, no constraint violations), below the nearest
+heuristic (192); docs/learners.md has the measurements.
 """
 
 from __future__ import annotations
