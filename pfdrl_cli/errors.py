@@ -3,6 +3,7 @@
 `UsageError`  -> exit 2: a bad value, an unknown name, a missing path.
 `DataError`   -> exit 1: a file that exists but cannot be used (corrupt log, bad checkpoint).
 `RunFailure`  -> exit 1: a runtime failure (divergence, write error).
+`Interrupted` -> exit 130: stopped by SIGINT / SIGTERM after checkpointing; re-running resumes.
 
 Library code raises these with one clear line; it never prints.
 """
@@ -26,3 +27,7 @@ class DataError(PfdrlError):
 
 class RunFailure(PfdrlError):
     exit_code = 1
+
+
+class Interrupted(PfdrlError):
+    exit_code = 130

@@ -302,18 +302,18 @@ def _checkpoint(learner: Any, runs: list[_Run], writers: list[Any], env_steps: i
     return name
 
 
-# State-dict entries with a leading run axis [R, ...]; everything else is shared by the R runs
-# (Adam's step count, counters, the config and obs_index, the buffer's ring position).
+# State-dict entries with a leading run axis [R, ...] (plus every buffer field); everything else
+# is shared by the R runs (Adam's step count, counters, the config and obs_index, the ring position).
 _PER_RUN_PREFIXES = ("actor.", "critic.", "adam.actor.exp_avg", "adam.critic.exp_avg", "alpha", "rng.keys",
-                     "meta.seeds", "buffer.state", "buffer.action", "buffer.reward", "buffer.next_state",
-                     "buffer.terminated")
+                     "meta.seeds")
 
 
 def _single_run(sd: dict[str, Any], r: _Run, learner: Any) -> dict[str, Any]:
     """Run r's slice of a stacked state dict, shaped as a learner with R = 1 would save it."""
     if learner.R == 1:
         return sd
-    return {k: (v[r.index : r.index + 1].clone() if k.startswith(_PER_RUN_PREFIXES) else v) for k, v in sd.items()}
+    per_run = _PER_RUN_PREFIXES + tuple(f"buffer.{k}" for k in learner.buffer.FIELDS)
+    return {k: (v[r.index : r.index + 1].clone() if k.startswith(per_run) else v) for k, v in sd.items()}
 
 
 def _resume(learner: Any, runs: list[_Run]) -> int:

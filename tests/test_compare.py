@@ -166,3 +166,39 @@ def test_learner_options_reach_every_run_and_an_out_keeps_its_options(tmp_path: 
     err = capsys.readouterr().err
     assert "use another --out" in err and len(err.strip().splitlines()) == 1
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == before  # nothing touched
+
+
+@pytest.mark.slow
+def test_sigterm_stops_compare_at_checkpoints_and_a_rerun_resumes_exactly(tmp_path: Path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cmd = [sys.executable, "-m", "pfdrl_cli.cli", "compare", "--scenario", "smoke", "--preset", "smoke",
+           "--seeds", "2", "--episodes", "300", "--checkpoint-every", "0", "--algos", "maddpg,pf-maddpg",
+           "--jobs", "2", "--record", "summary", "--no-figures"]
+    out, ref = tmp_path / "cmp", tmp_path / "ref"
+    proc = subprocess.Popen([*cmd, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    runs = [out / "smoke" / a / f"s{s}" for a in ("maddpg", "pf-maddpg") for s in (0, 1)]
+    deadline = time.time() + 120
+    while time.time() < deadline and not all((r / "run.mcap").exists() for r in runs):
+        time.sleep(0.2)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err.decode()
+    lines = err.decode().strip().splitlines()
+    assert len(lines) == 1 and "re-run the same command to resume" in lines[0]
+    for r in runs:  # every run stopped at an episode boundary with a checkpoint, none reported finished
+        summary = json.loads((r / "summary.json").read_text())
+        assert summary["status"] == "interrupted" and 0 < summary["episodes_done"] < 300
+        assert (r / "resume.safetensors").is_file() and not (r / "results.json").exists()
+    assert subprocess.run([*cmd, "--out", str(out)], capture_output=True, timeout=300).returncode == 0
+    assert subprocess.run([*cmd, "--out", str(ref)], capture_output=True, timeout=300).returncode == 0
+    for r in runs:  # resumed runs equal uninterrupted ones
+        a = read_results(r / "results.json")
+        b = read_results(ref / r.relative_to(out) / "results.json")
+        assert a.returns.shape == (300, 2) and np.array_equal(a.returns, b.returns)

@@ -7,6 +7,10 @@ interrupted (it has resume.safetensors) resumes alone; a finished cell (results.
 requested episodes) is skipped; a cell killed before its first checkpoint restarts from scratch.
 Every task runs in a worker process and returns one status row per cell, so one failed run is
 reported while the others go on.
+
+SIGINT / SIGTERM (local backend): the main process forwards SIGTERM to its workers and cancels
+the tasks not yet started; each task in flight finishes its episode, checkpoints every run and
+returns status "interrupted" (no results.json), so re-running the same command resumes exactly.
 """
 
 from __future__ import annotations
@@ -21,6 +25,20 @@ from pathlib import Path
 from typing import Any
 
 from pfdrl_cli.analysis.grid import RESULTS_FILE, Cell, local_returns, write_results
+
+_STOP = {"flag": False}  # set by a signal: the task in flight stops at its next episode boundary
+
+
+def request_stop(signum: int | None = None, frame: Any = None) -> None:
+    _STOP["flag"] = True
+
+
+def _worker_init() -> None:
+    """Pool workers: SIGINT / SIGTERM ask the task in flight to checkpoint and stop."""
+    import signal
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, request_stop)
 
 
 @dataclass(frozen=True)
@@ -84,20 +102,23 @@ def run_task(task: Task) -> list[dict[str, Any]]:
     torch.set_num_threads(task.threads)
     out = Path(task.out)
     t0 = time.perf_counter()
+    if _STOP["flag"]:  # stopped before this task began: leave its cells as they are
+        return [{"cell": asdict(c), "status": "interrupted", "wall_s": 0.0} for c in task.cells]
     try:
-        _train_cells(task, out)
+        status = _train_cells(task, out)
     except Exception as e:  # reported per cell; the pool goes on with other tasks
         msg = f"{type(e).__name__}: {e}"
         return [{"cell": asdict(c), "status": "failed", "error": msg, "trace": traceback.format_exc(limit=5),
                  "wall_s": time.perf_counter() - t0} for c in task.cells]
-    return [{"cell": asdict(c), "status": "done", "wall_s": time.perf_counter() - t0} for c in task.cells]
+    return [{"cell": asdict(c), "status": status, "wall_s": time.perf_counter() - t0} for c in task.cells]
 
 
-def _train_cells(task: Task, out: Path) -> None:
+def _train_cells(task: Task, out: Path) -> str:
+    """Train the task's cells; "done" with results.json written, or "interrupted" at a checkpoint."""
     from pfdrl_cli.learn import LearnerConfig
     from pfdrl_cli.record import open_log
     from pfdrl_cli.sim import load_scenario
-    from pfdrl_cli.training import TrainSpec, train
+    from pfdrl_cli.training import DoneEvent, TrainSpec, train
 
     first = task.cells[0]
     dirs = tuple(c.run_dir(out) for c in task.cells)
@@ -114,14 +135,19 @@ def _train_cells(task: Task, out: Path) -> None:
                      checkpoint_every=task.checkpoint_every, command=task.command, preset=first.preset,
                      resume=task.resume, extra_config={"compare_cell": asdict(first)})
     t0 = time.perf_counter()
-    for _ in train(spec):
-        pass
+    status = "done"
+    for ev in train(spec, should_stop=lambda: _STOP["flag"]):
+        if isinstance(ev, DoneEvent) and ev.status != "finished":
+            status = "interrupted"
+    if status == "interrupted":
+        return status
     wall = time.perf_counter() - t0
     for c, d in zip(task.cells, dirs, strict=True):
         log = open_log(d)
         alpha = [m["alpha"] for m in log.train_metrics()] if c.algo == "apf-maddpg" else None
         write_results(d, c, log.episodes(), wall / len(task.cells),
                       {"alpha": alpha, "scenario": sc.to_dict()}, local_return=local_returns(log))
+    return status
 
 
 @dataclass
@@ -144,24 +170,53 @@ def execute(tasks: list[Task], *, jobs: int, backend: str, address: str | None,
     if backend == "ray":
         yield from _execute_ray(tasks, jobs, address, total)
         return
+    import signal
+
+    _STOP["flag"] = False
     if jobs == 1:
-        for t in tasks:
-            rows.extend(run_task(t))
-            yield _progress(rows, total, running=0)
+        old = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            for t in tasks:
+                rows.extend(run_task(t))
+                yield _progress(rows, total, running=0)
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
         return
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import CancelledError, ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(run_task, t) for t in tasks]
-        for fut in as_completed(futures):
-            rows.extend(fut.result())
-            yield _progress(rows, total, running=min(jobs, sum(not f.done() for f in futures)))
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init) as pool:
+        futures = {pool.submit(run_task, t): t for t in tasks}
+
+        def stop(signum: int, frame: Any) -> None:
+            request_stop()
+            for f in futures:
+                f.cancel()  # not started yet: never starts
+            for p in list(getattr(pool, "_processes", {}).values()):  # started: checkpoint and stop
+                try:
+                    os.kill(p.pid, signal.SIGTERM)
+                except (ProcessLookupError, OSError):
+                    pass
+
+        old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            for fut in as_completed(futures):
+                try:
+                    rows.extend(fut.result())
+                except CancelledError:
+                    rows.extend({"cell": asdict(c), "status": "interrupted", "wall_s": 0.0}
+                                for c in futures[fut].cells)
+                yield _progress(rows, total, running=min(jobs, sum(not f.done() for f in futures)))
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
 
 
 def _progress(rows: list[dict[str, Any]], total: int, running: int) -> Progress:
     failed = sum(r["status"] == "failed" for r in rows)
-    return Progress(len(rows) - failed, failed, running, total, rows)
+    done = sum(r["status"] == "done" for r in rows)
+    return Progress(done, failed, running, total, rows)
 
 
 def _execute_ray(tasks: list[Task], jobs: int, address: str | None, total: int) -> Iterator[Progress]:

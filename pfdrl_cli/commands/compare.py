@@ -25,7 +25,7 @@ from pfdrl_cli.commands.common import (
     stderr,
     stdout,
 )
-from pfdrl_cli.errors import RunFailure, UsageError
+from pfdrl_cli.errors import Interrupted, RunFailure, UsageError
 
 ALGOS = ("maddpg", "f-maddpg", "pf-maddpg", "apf-maddpg")
 DEFAULT_EPISODES = 300
@@ -119,10 +119,14 @@ def command(
         cells = expand_grid(scenarios=scenarios, algos=algo_list, seeds=seed_values, alphas=alpha_list,
                             episodes=episodes, preset=preset)
         _check_same_options(out_dir, {"learner": dict(overrides), "personalize": personalize})
-        failed = _run_grid(cells, out_dir, jobs=jobs, backend=backend, address=address,
-                           batch=batch_runs == "auto", command=command_line, envs=envs, record=record,
-                           checkpoint_every=checkpoint_every, personalize=personalize, learner=overrides,
-                           quiet=json_out)
+        failed, stopped = _run_grid(cells, out_dir, jobs=jobs, backend=backend, address=address,
+                                    batch=batch_runs == "auto", command=command_line, envs=envs, record=record,
+                                    checkpoint_every=checkpoint_every, personalize=personalize,
+                                    learner=overrides, quiet=json_out)
+        if stopped:
+            finished = sum((c.run_dir(out_dir) / "results.json").is_file() for c in cells)
+            raise Interrupted(f"interrupted: {finished} of {len(cells)} runs finished, the others stopped at "
+                              f"their last checkpoint; re-run the same command to resume")
         files = [c.run_dir(out_dir) / "results.json" for c in cells if (c.run_dir(out_dir) / "results.json").is_file()]
         if not files:
             raise RunFailure(f"every run failed; first error: {failed[0]['error'] if failed else 'unknown'}")
@@ -228,7 +232,8 @@ def _scenarios(scenario: str | None, users: list[int] | None,
 
 def _run_grid(cells: list[Any], out: Path, *, jobs: int, backend: str, address: str | None, batch: bool,
               command: str, envs: int, record: str, checkpoint_every: int, personalize: str | None,
-              learner: tuple[tuple[str, Any], ...], quiet: bool) -> list[dict[str, Any]]:
+              learner: tuple[tuple[str, Any], ...], quiet: bool) -> tuple[list[dict[str, Any]], bool]:
+    """Train the grid; (failed rows, whether a signal stopped it)."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -244,6 +249,7 @@ def _run_grid(cells: list[Any], out: Path, *, jobs: int, backend: str, address: 
                              record=record, checkpoint_every=checkpoint_every, personalize=personalize,
                              learner=learner)
     failed: list[dict[str, Any]] = []
+    stopped = False
     with Progress(TextColumn("[bold]runs"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[stats]}"),
                   TimeElapsedColumn(), TimeRemainingColumn(), console=stderr,
                   disable=not stderr.is_terminal) as progress:
@@ -251,9 +257,10 @@ def _run_grid(cells: list[Any], out: Path, *, jobs: int, backend: str, address: 
                                 stats=f"{len(done)} already done, {len(tasks)} tasks")
         for p in execute(tasks, jobs=jobs, backend=backend, address=address):
             failed = [r for r in p.rows if r["status"] == "failed"]
+            stopped = any(r["status"] == "interrupted" for r in p.rows)
             progress.update(bar, completed=len(done) + p.done + p.failed,
                             stats=f"done {len(done) + p.done}  running {p.running}  failed {p.failed}")
-    return failed
+    return failed, stopped
 
 
 def _trajectory_figure(report: dict[str, Any], out: Path) -> list[Path]:
