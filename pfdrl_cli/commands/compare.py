@@ -3,7 +3,8 @@
 Each cell (scenario x algorithm [x alpha] x seed) is an ordinary run directory under --out
 (<out>/<scenario>/<algo>/s<seed>), so every run can be replayed and evaluated; each also writes
 a compact results.json from which the report is rebuilt without the logs (--from DIR...).
-Re-running the same command skips finished runs and resumes interrupted ones. The report
+Re-running the same command skips finished runs and resumes interrupted ones; Ctrl-C or SIGTERM
+checkpoints every run in flight and exits 130. The report
 (report.md, report.json, curves.csv, PNG figures) goes to --out; exit code 1 if any run failed.
 """
 
