@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Greedy evaluation of every run's final checkpoint, and of hover / nearest, on the same 16 fresh
 # worlds (--seed 1000000), two evaluations at a time. Output: one `pfdrl evaluate --json` file per
-# run in OUT (docs/results/greedy holds the study's). Needs the run directories (their logs hold
+# run in OUT. Needs the run directories (their logs hold
 # the checkpoints), so it runs after `pfdrl compare`, not from docs/results.
 #   scripts/greedy_eval.sh OUT RUNS_DIR... ; python scripts/greedy_table.py OUT
 set -euo pipefail

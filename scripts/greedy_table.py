@@ -1,6 +1,6 @@
 """Markdown table of greedy returns per scenario and algorithm, with the hover / nearest baselines.
 
-    python scripts/greedy_table.py docs/results/greedy
+    python scripts/greedy_table.py OUT
 
 Reads the `pfdrl evaluate --json` files that scripts/greedy_eval.sh writes: `base_<scenario>_<policy>.json`
 for the baselines and `<study>_<scenario>_<label>_s<seed>.json` for trained runs. Each run's
