@@ -15,7 +15,7 @@ Rules, per UAV (vectorised over E and N; K obstacles loop, K is a handful):
   2. walls (6c/6d): clamp each component so the move ends inside [0, L];
   3. obstacles (6e): a move whose end lies in a safe zone (distance < radius + phi) stops at
      the zone's edge and slides the rest of the way along the tangent there;
-  4. the result is rounded to float32 (what the learner stores and the log records) and checked
+  4. the result is rounded to float32 (what the log records) and checked
      with the simulator's own `move_uavs`; a UAV whose shielded move would still break a rule
      (a later rule undid an earlier one, e.g. a zone next to a wall) tries 0.5, 0.25 and 0.1 of
      it, then hovers, which is always safe from a safe position. Non-finite actions hover.
