@@ -166,6 +166,10 @@ def test_learner_options_reach_every_run_and_an_out_keeps_its_options(tmp_path: 
     err = capsys.readouterr().err
     assert "use another --out" in err and len(err.strip().splitlines()) == 1
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == before  # nothing touched
+    (out / "compare-options.json").unlink()  # runs of unknown options (an older pfdrl) are not mixed in either
+    open(out / "smoke" / "maddpg" / "s0" / "resume.safetensors", "ab").close()
+    assert main([*base, "--learner", "gamma=0.9", "--learner", "hidden=8,8"]) == 2
+    assert "holds runs but no compare-options.json" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -85,7 +85,7 @@ def test_trained_critics_predict_the_return_the_greedy_policy_earns(algo: str, t
     s = torch.as_tensor(np.array(states[:20]), dtype=torch.float32).reshape(1, -1, learner.state_dim)
     a = torch.as_tensor(np.array(actions[:20]), dtype=torch.float32).reshape(1, -1, 2 * SC.num_uavs)
     with torch.no_grad():
-        q = learner._critic_tail(learner.mu.layers, learner._critic_pre(learner.mu, learner._expand(s),
-                                                                          learner._expand(a)))
+        state_g = learner._obs(s) if learner.ego else learner._expand(s)
+        q = learner._critic_tail(learner.mu.layers, learner._critic_pre(learner.mu, state_g, learner._expand(a)))
     ratio = float(q.mean() / g.mean())
     assert 0.75 < ratio < 1.3, (algo, float(q.mean()), float(g.mean()))

@@ -185,32 +185,41 @@ def execute(tasks: list[Task], *, jobs: int, backend: str, address: str | None,
         return
     import multiprocessing as mp
     from concurrent.futures import CancelledError, ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
 
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init) as pool:
-        futures = {pool.submit(run_task, t): t for t in tasks}
+    futures: dict[Any, Task] = {}
+    pools: list[ProcessPoolExecutor] = []
 
-        def stop(signum: int, frame: Any) -> None:
-            request_stop()
-            for f in futures:
-                f.cancel()  # not started yet: never starts
+    def stop(signum: int, frame: Any) -> None:  # installed before the pool exists: no window
+        request_stop()
+        for f in list(futures):
+            f.cancel()  # not started yet: never starts
+        for pool in pools:
             for p in list(getattr(pool, "_processes", {}).values()):  # started: checkpoint and stop
                 try:
                     os.kill(p.pid, signal.SIGTERM)
                 except (ProcessLookupError, OSError):
                     pass
 
-        old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init) as pool:
+            pools.append(pool)
+            for t in tasks:
+                futures[pool.submit(run_task, t)] = t
             for fut in as_completed(futures):
                 try:
                     rows.extend(fut.result())
-                except CancelledError:
+                except (CancelledError, BrokenProcessPool):
+                    if not _STOP["flag"]:
+                        raise
                     rows.extend({"cell": asdict(c), "status": "interrupted", "wall_s": 0.0}
                                 for c in futures[fut].cells)
                 yield _progress(rows, total, running=min(jobs, sum(not f.done() for f in futures)))
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def _progress(rows: list[dict[str, Any]], total: int, running: int) -> Progress:

@@ -119,15 +119,17 @@ def command(
             raise UsageError(f"--out {out_dir}: is a file, expected a directory")
         cells = expand_grid(scenarios=scenarios, algos=algo_list, seeds=seed_values, alphas=alpha_list,
                             episodes=episodes, preset=preset)
-        _check_same_options(out_dir, {"learner": dict(overrides), "personalize": personalize})
+        _check_same_options(out_dir, {"learner": {k: v for k, v in overrides if k != "device"},
+                                      "personalize": personalize, "preset": preset})
         failed, stopped = _run_grid(cells, out_dir, jobs=jobs, backend=backend, address=address,
                                     batch=batch_runs == "auto", command=command_line, envs=envs, record=record,
                                     checkpoint_every=checkpoint_every, personalize=personalize,
                                     learner=overrides, quiet=json_out)
         if stopped:
             finished = sum((c.run_dir(out_dir) / "results.json").is_file() for c in cells)
+            also = f"; {len(failed)} run(s) failed, e.g. {failed[0]['error']}" if failed else ""
             raise Interrupted(f"interrupted: {finished} of {len(cells)} runs finished, the others stopped at "
-                              f"their last checkpoint; re-run the same command to resume")
+                              f"their last checkpoint; re-run the same command to resume{also}")
         files = [c.run_dir(out_dir) / "results.json" for c in cells if (c.run_dir(out_dir) / "results.json").is_file()]
         if not files:
             raise RunFailure(f"every run failed; first error: {failed[0]['error'] if failed else 'unknown'}")
@@ -204,11 +206,14 @@ def _check_same_options(out: Path, options: dict[str, Any]) -> None:
         try:
             before = json.loads(path.read_text())
         except (OSError, ValueError):
-            before = None
-        if before is not None and before != json.loads(json.dumps(options)):
+            raise UsageError(f"--out {out}: {OPTIONS_FILE} is unreadable; use another --out") from None
+        if before != json.loads(json.dumps(options)):
             raise UsageError(f"--out {out}: its runs were trained with {json.dumps(before)}, not "
                              f"{json.dumps(options)}; use another --out")
         return
+    if out.is_dir() and any(out.rglob("resume.safetensors")):
+        raise UsageError(f"--out {out}: holds runs but no {OPTIONS_FILE} (an older pfdrl, or not a compare "
+                         "directory); use another --out")
     out.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(options, indent=1) + "\n")
 

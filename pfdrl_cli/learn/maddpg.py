@@ -108,8 +108,9 @@ class StackedMaddpg:
             rho = self.config.noise_corr
             if rho > 0:
                 if self._noise is None or self._noise.shape != extra.shape:
-                    self._noise = np.zeros_like(extra)
-                self._noise = rho * self._noise + np.sqrt(1.0 - rho * rho) * extra
+                    self._noise = extra  # start in the stationary distribution (std noise_std)
+                else:
+                    self._noise = rho * self._noise + np.sqrt(1.0 - rho * rho) * extra
                 extra = self._noise
         o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         with torch.no_grad():
@@ -121,7 +122,9 @@ class StackedMaddpg:
         return np.clip(act, -1.0, 1.0).astype(np.float32)
 
     def begin_episode(self) -> None:
-        """Restart the AR(1) exploration noise (a new episode starts from white noise)."""
+        """Restart the AR(1) exploration noise (a new episode starts from a fresh draw)."""
+        if self._window:
+            raise ValueError("n-step transitions are still pending: pass truncated= on an episode's last slot")
         self._noise = None
 
     def warming_up(self, env_steps: int) -> bool:
