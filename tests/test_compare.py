@@ -136,7 +136,8 @@ def test_bad_compare_values_exit_2(tmp_path: Path, capsys):
                          (["--learner", "gamma"], "is not KEY=VALUE"),
                          (["--learner", "gamma=high"], "--learner gamma: 'high' is not a number"),
                          (["--learner", "gamma=1.5"], "--learner gamma must be in [0, 1]"),
-                         (["--learner", "obs_encoding=pixels"], "--learner obs_encoding must be one of raw, ego")):
+                         (["--learner", "obs_encoding=pixels"], "--learner obs_encoding must be one of raw, ego"),
+                         (["--device", "tpu"], "--device: 'tpu' is not cpu or cuda")):
         assert main(["compare", *args, "--out", str(tmp_path / "o")]) == 2
         err = capsys.readouterr().err
         assert needle in err and len(err.strip().splitlines()) == 1

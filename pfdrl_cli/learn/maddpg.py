@@ -149,11 +149,11 @@ class StackedMaddpg:
         if ends.any() and not ends.all():
             raise ValueError("n-step returns need the envs of a batch to end their episodes together")
         self._window.append(tuple(np.array(v, dtype=np.float32) for v in (state, action, reward, terminated)))
+        next_state = np.asarray(next_state, dtype=np.float32)
         if len(self._window) == self.config.n_step:
-            self._store_oldest(np.asarray(next_state, dtype=np.float32))
-        if ends.any():
-            while self._window:
-                self._store_oldest(np.asarray(next_state, dtype=np.float32))
+            self._store_oldest(next_state)
+        while ends.any() and self._window:
+            self._store_oldest(next_state)
 
     def _store_oldest(self, next_state: np.ndarray) -> None:
         """Store the window's oldest transition with its len(window)-step return."""
@@ -445,7 +445,7 @@ class StackedMaddpg:
         """Rebuild a learner (config, sizes, seeds) from a state dict alone and load it."""
         try:
             meta = json.loads(sd["meta.config"].numpy().tobytes().decode())
-            cfg_d = checkpoint_config(sd) if device is None else {**checkpoint_config(sd), "device": device}
+            cfg_d = {**checkpoint_config(sd), **({} if device is None else {"device": device})}
             learner = cls(LearnerConfig.from_dict(cfg_d), sd["meta.obs_index"].numpy(), meta["state_dim"],
                           sd["meta.seeds"].tolist())
         except (KeyError, ValueError) as e:
@@ -481,7 +481,7 @@ def greedy_policy(source: StackedMaddpg | Mapping[str, Tensor], run: int = 0
     except (KeyError, IndexError, ValueError) as e:
         raise DataError(f"no actor for run {run} in this checkpoint: {e}") from e
     N, obs_dim = layers[0][0].shape[:2]
-    encoding = checkpoint_config(sd).get("obs_encoding", "raw")
+    encoding = checkpoint_config(sd)["obs_encoding"]
 
     def policy(obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs)
