@@ -201,9 +201,57 @@ def test_sigterm_stops_compare_at_checkpoints_and_a_rerun_resumes_exactly(tmp_pa
         summary = json.loads((r / "summary.json").read_text())
         assert summary["status"] == "interrupted" and 0 < summary["episodes_done"] < 300
         assert (r / "resume.safetensors").is_file() and not (r / "results.json").exists()
+    from pfdrl_cli.analysis.grid import expand_grid
+    from pfdrl_cli.analysis.runner import plan_tasks
+
+    cells = expand_grid(scenarios=[("smoke", "smoke", None, None)], algos=["maddpg", "pf-maddpg"], seeds=[0, 1],
+                        alphas=None, episodes=300, preset="smoke")
+    tasks, done = plan_tasks(cells, out, batch_runs=True, jobs=2, command="", num_envs=1, record="summary",
+                             checkpoint_every=0, personalize=None)
+    assert not done and all(t.resume for t in tasks)  # each cell's two seeds resume as one batched learner
+    assert sorted(len(t.cells) for t in tasks) == [2, 2]
     assert subprocess.run([*cmd, "--out", str(out)], capture_output=True, timeout=300).returncode == 0
     assert subprocess.run([*cmd, "--out", str(ref)], capture_output=True, timeout=300).returncode == 0
     for r in runs:  # resumed runs equal uninterrupted ones
         a = read_results(r / "results.json")
         b = read_results(ref / r.relative_to(out) / "results.json")
         assert a.returns.shape == (300, 2) and np.array_equal(a.returns, b.returns)
+
+
+_WORKER_MEMORY_SCRIPT = """
+import gc, sys, weakref
+from pathlib import Path
+gc.disable()  # only what the worker itself frees counts
+from pfdrl_cli.analysis.grid import Cell
+from pfdrl_cli.analysis.runner import Task, run_task
+from pfdrl_cli.learn import StackedMaddpg
+learners = []
+init = StackedMaddpg.__init__
+def tracked(self, *a, **k):
+    init(self, *a, **k)
+    learners.append(weakref.ref(self))
+StackedMaddpg.__init__ = tracked
+out = Path(sys.argv[1])
+alive = []
+for algo in ("maddpg", "pf-maddpg"):
+    cell = Cell("smoke", "smoke", None, None, algo, None, 0, 2, "smoke")
+    rows = run_task(Task(cells=(cell,), out=str(out), resume=False, threads=1, command="", num_envs=1,
+                         record="summary", checkpoint_every=0))
+    assert rows[0]["status"] == "done", rows
+    alive.append(sum(r() is not None for r in learners))
+print(alive)
+"""
+
+
+def test_a_worker_frees_each_tasks_learner_before_the_next_task(tmp_path: Path):
+    """A compare worker runs tasks one after another; a learner (replay buffers included) still
+    alive when the next task allocates its own doubles the peak RSS. The first learner of a fresh
+    process is caught in a reference cycle by torch's lazy torch._dynamo import, so this runs in a
+    new interpreter, with automatic garbage collection off."""
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", _WORKER_MEMORY_SCRIPT, str(tmp_path)], capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip().splitlines()[-1] == "[0, 0]"

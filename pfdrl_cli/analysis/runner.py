@@ -2,9 +2,10 @@
 
 Work is split into tasks. Fresh cells that differ only in seed form one task trained as one
 batched learner (`--batch-runs auto`: parameters [R * N, ...], R x E environments, one optimiser
-step for all; each run keeps its own seeds, log and federated aggregation). A cell that was
-interrupted (it has resume.safetensors) resumes alone; a finished cell (results.json for the
-requested episodes) is skipped; a cell killed before its first checkpoint restarts from scratch.
+step for all; each run keeps its own seeds, log and federated aggregation). Interrupted cells
+(they have resume.safetensors) of one group that stopped at the same checkpoint resume as one
+batched learner again (`training._resume` stacks their resume files); a finished cell
+(results.json for the requested episodes) is skipped; a cell killed before its first checkpoint restarts from scratch.
 Every task runs in a worker process and returns one status row per cell, so one failed run is
 reported while the others go on.
 
@@ -84,19 +85,29 @@ def plan_tasks(cells: list[Cell], out: Path, *, batch_runs: bool, jobs: int, com
     threads = max(1, (os.cpu_count() or 1) // max(jobs, 1))
     common = dict(out=str(out), threads=threads, command=command, num_envs=num_envs, record=record,
                   checkpoint_every=checkpoint_every, personalize=personalize, learner=learner)
-    tasks = [Task(cells=(c,), resume=True, **common) for c in resume]  # type: ignore[arg-type]
-    if batch_runs:
-        groups: dict[tuple[Any, ...], list[Cell]] = {}
-        for c in fresh:
-            groups.setdefault(c.group_key(), []).append(c)
-        tasks += [Task(cells=tuple(g), resume=False, **common) for g in groups.values()]  # type: ignore[arg-type]
-    else:
+    if not batch_runs:
+        tasks = [Task(cells=(c,), resume=True, **common) for c in resume]  # type: ignore[arg-type]
         tasks += [Task(cells=(c,), resume=False, **common) for c in fresh]  # type: ignore[arg-type]
+        return tasks, done
+    from pfdrl_cli.training import resume_point
+
+    # Interrupted cells resume batched too: cells of one group stopped at the same checkpoint
+    # (one batched task, checkpointed together) continue as one learner again.
+    groups: dict[tuple[Any, ...], list[Cell]] = {}
+    for c in resume:
+        point = resume_point(c.run_dir(out)) or ("unreadable", c.seed)  # alone: its error names it
+        groups.setdefault(("resume", c.group_key(), point), []).append(c)
+    for c in fresh:
+        groups.setdefault(("fresh", c.group_key()), []).append(c)
+    tasks = [Task(cells=tuple(g), resume=key[0] == "resume", **common)  # type: ignore[arg-type]
+             for key, g in groups.items()]
     return tasks, done
 
 
 def run_task(task: Task) -> list[dict[str, Any]]:
     """Worker entry point: train the task's cells (R = len(cells)), write their results files."""
+    import gc
+
     import torch
 
     torch.set_num_threads(task.threads)
@@ -110,6 +121,12 @@ def run_task(task: Task) -> list[dict[str, Any]]:
         msg = f"{type(e).__name__}: {e}"
         return [{"cell": asdict(c), "status": "failed", "error": msg, "trace": traceback.format_exc(limit=5),
                  "wall_s": time.perf_counter() - t0} for c in task.cells]
+    finally:
+        # A worker runs task after task. The first torch optimizer of a process imports
+        # torch._dynamo lazily, and that import leaves the call stack of the moment (the learner,
+        # its replay buffers included) in a reference cycle, so without a full collection here
+        # the next task allocated its buffers beside this one's: peak RSS ~2x the buffers.
+        gc.collect()
     return [{"cell": asdict(c), "status": status, "wall_s": time.perf_counter() - t0} for c in task.cells]
 
 
