@@ -317,12 +317,20 @@ def _single_run(sd: dict[str, Any], r: _Run, learner: Any) -> dict[str, Any]:
 
 
 def _resume(learner: Any, runs: list[_Run]) -> int:
+    """Load every run's resume file into the learner; the env steps they were saved at.
+
+    R > 1 resumes runs that were checkpointed together (one batched task of `pfdrl compare`): the
+    per-run entries are stacked along the run axis and everything the runs share (Adam's step,
+    the counters, the ring position) must be equal in every file, so the batch continues exactly
+    as it would have without the stop (a batched run equals that run alone, bit for bit).
+    """
+    import torch
     from safetensors import SafetensorError
     from safetensors.torch import load
 
     from pfdrl_cli.errors import DataError
 
-    env_steps = None
+    sds, steps = [], set()
     for r in runs:
         path = r.run_dir / RESUME_FILE
         if not path.is_file():
@@ -333,14 +341,40 @@ def _resume(learner: Any, runs: list[_Run]) -> int:
             meta = _safetensors_metadata(data)
         except (SafetensorError, ValueError) as e:
             raise DataError(f"{path}: not a valid safetensors resume file ({e})") from None
-        if learner.R > 1:
-            raise UsageError("resume trains one run at a time (R = 1)")
-        learner.load_state_dict(sd)
+        sds.append(sd)
         r.episodes_done = int(meta["episodes_done"])
         r.last_checkpoint = meta["checkpoint"]
         r.restore_seed_streams(int(meta["episodes_spawned"]), json.loads(meta["noise_rng"]))
-        env_steps = int(meta["env_steps"])
-    return int(env_steps or 0)
+        steps.add(int(meta["env_steps"]))
+    if len(sds) == 1:
+        learner.load_state_dict(sds[0])
+        return steps.pop()
+    where = ", ".join(str(r.run_dir) for r in runs)
+    if len(steps) > 1 or len({r.episodes_done for r in runs}) > 1 or set().union(*sds) != set(sds[0]):
+        raise UsageError(f"runs {where} were not checkpointed together; resume them one by one")
+    per_run = _PER_RUN_PREFIXES + tuple(f"buffer.{k}" for k in learner.buffer.FIELDS)
+    merged = {}
+    for k, v in sds[0].items():
+        if k.startswith(per_run):
+            merged[k] = torch.cat([sd[k] for sd in sds])
+        elif all(torch.equal(sd[k], v) for sd in sds[1:]):
+            merged[k] = v
+        else:
+            raise UsageError(f"runs {where} were not checkpointed together ({k} differs); "
+                             "resume them one by one")
+    learner.load_state_dict(merged)
+    return steps.pop()
+
+
+def resume_point(run_dir: Path) -> tuple[int, int] | None:
+    """(episodes_done, env_steps) of a run's resume file, from its header only; None if unreadable."""
+    try:
+        with open(run_dir / RESUME_FILE, "rb") as f:
+            n = int.from_bytes(f.read(8), "little")
+            meta = _safetensors_metadata(n.to_bytes(8, "little") + f.read(min(max(n, 0), 1 << 20)))
+        return int(meta["episodes_done"]), int(meta["env_steps"])
+    except (OSError, ValueError, KeyError):
+        return None
 
 
 def _safetensors_metadata(data: bytes) -> dict[str, str]:

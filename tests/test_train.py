@@ -247,3 +247,33 @@ def test_buffer_holds_the_actor_action_and_the_log_the_shielded_one(tmp_path: Pa
     assert np.any(np.linalg.norm(buf, axis=-1) > 1.01)  # the actor's (uniform warm-up) actions are not
     same = np.all(buf == logged, axis=-1)
     assert 0.3 < same.mean() < 1.0  # equal wherever the shield let the action through
+
+
+def _batch_spec(dirs: list[Path], seeds: tuple[int, ...], episodes: int, resume: bool = False):
+    from pfdrl_cli.learn import LearnerConfig
+    from pfdrl_cli.sim import load_scenario
+    from pfdrl_cli.training import TrainSpec
+
+    for d in dirs:
+        d.mkdir(parents=True, exist_ok=True)
+    return TrainSpec(scenario=load_scenario("smoke"), learner=LearnerConfig.from_preset("smoke", algo="pf-maddpg"),
+                     episodes=episodes, seeds=seeds, run_dirs=tuple(dirs), record="summary", checkpoint_every=0,
+                     preset="smoke", resume=resume)
+
+
+def test_a_batch_resumes_as_one_learner_exactly_and_refuses_runs_stopped_apart(tmp_path: Path):
+    from pfdrl_cli.errors import UsageError
+    from pfdrl_cli.training import train
+
+    ref, part = [tmp_path / "ref" / s for s in "ab"], [tmp_path / "part" / s for s in "ab"]
+    list(train(_batch_spec(ref, (0, 1), 12)))
+    list(train(_batch_spec(part, (0, 1), 8)))  # 160 slots: past the 100-step warm-up, updates ran
+    list(train(_batch_spec(part, (0, 1), 12, resume=True)))
+    for a, b in zip(part, ref, strict=True):
+        assert np.array_equal(_returns(a), _returns(b)) and len(_returns(a)) == 12
+    assert not np.array_equal(_returns(ref[0]), _returns(ref[1]))  # two runs, not one twice
+    apart = [tmp_path / "apart" / s for s in "ab"]
+    list(train(_batch_spec(apart[:1], (0,), 2)))
+    list(train(_batch_spec(apart[1:], (1,), 3)))
+    with pytest.raises(UsageError, match="not checkpointed together"):
+        list(train(_batch_spec(apart, (0, 1), 6, resume=True)))
