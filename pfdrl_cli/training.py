@@ -282,7 +282,8 @@ def _checkpoint(learner: Any, runs: list[_Run], writers: list[Any], env_steps: i
     from pfdrl_cli.record import write_summary
     from pfdrl_cli.record.writer import canonical_safetensors
 
-    full = learner.state_dict(include_buffer=True)
+    # The buffers as views, not a copy (ReplayBuffer.state_dict): serialised run by run below.
+    full = {**learner.state_dict(), **learner.buffer.state_dict()}
     name = f"ep{runs[0].episodes_done}"
     for r, w in zip(runs, writers, strict=True):
         nets = {k: v for k, v in full.items() if not k.startswith("buffer.")}
@@ -295,7 +296,7 @@ def _checkpoint(learner: Any, runs: list[_Run], writers: list[Any], env_steps: i
             "episodes_spawned": str(r.episodes_done),
         }
         tensors = _single_run(dict(full), r, learner)
-        data = canonical_safetensors(save({k: v.contiguous() for k, v in tensors.items()}, resume_meta))
+        data = canonical_safetensors(save({k: v.contiguous().cpu() for k, v in tensors.items()}, resume_meta))
         atomic_write(r.run_dir / RESUME_FILE, data, "; the previous checkpoint stays usable")
         r.last_checkpoint = name
         write_summary(r.run_dir, _summary(r, spec, "running", wall_s))
@@ -309,11 +310,15 @@ _PER_RUN_PREFIXES = ("actor.", "critic.", "adam.actor.exp_avg", "adam.critic.exp
 
 
 def _single_run(sd: dict[str, Any], r: _Run, learner: Any) -> dict[str, Any]:
-    """Run r's slice of a stacked state dict, shaped as a learner with R = 1 would save it."""
+    """Run r's slice of a stacked state dict, shaped as a learner with R = 1 would save it.
+
+    Views, not copies (run r's rows of a [R, ...] tensor are one contiguous block), so that a
+    checkpoint of R runs never holds more than one run's serialised bytes beside the buffers.
+    """
     if learner.R == 1:
         return sd
     per_run = _PER_RUN_PREFIXES + tuple(f"buffer.{k}" for k in learner.buffer.FIELDS)
-    return {k: (v[r.index : r.index + 1].clone() if k.startswith(per_run) else v) for k, v in sd.items()}
+    return {k: (v[r.index : r.index + 1] if k.startswith(per_run) else v) for k, v in sd.items()}
 
 
 def _resume(learner: Any, runs: list[_Run]) -> int:

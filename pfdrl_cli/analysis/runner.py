@@ -124,8 +124,8 @@ def run_task(task: Task) -> list[dict[str, Any]]:
     finally:
         # A worker runs task after task. The first torch optimizer of a process imports
         # torch._dynamo lazily, and that import leaves the call stack of the moment (the learner,
-        # its replay buffers included) in a reference cycle, so without a full collection here
-        # the next task allocated its buffers beside this one's: peak RSS ~2x the buffers.
+        # its replay buffers included) in a reference cycle: without a full collection here the
+        # next task could allocate its buffers while this one's were still held.
         gc.collect()
     return [{"cell": asdict(c), "status": status, "wall_s": time.perf_counter() - t0} for c in task.cells]
 

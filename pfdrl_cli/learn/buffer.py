@@ -129,7 +129,13 @@ class ReplayBuffer:
         return Batch(**out)
 
     def state_dict(self, prefix: str = "buffer.") -> dict[str, torch.Tensor]:
-        d = {prefix + k: v[:, : self.size].clone() for k, v in self.data.items()}
+        """The filled part of every field [R, size, ...] and the ring position.
+
+        The fields are views into the live buffer, not copies: a checkpoint serialises them
+        at once, and a copy of 10 runs' buffers doubled a compare worker's peak RSS (+800 MB,
+        docs/performance.md). Serialise (or clone) before the next `add`.
+        """
+        d = {prefix + k: v[:, : self.size] for k, v in self.data.items()}
         d[prefix + "ptr"] = torch.tensor(self.ptr, dtype=torch.int64)
         d[prefix + "size"] = torch.tensor(self.size, dtype=torch.int64)
         return d

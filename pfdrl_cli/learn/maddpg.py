@@ -391,7 +391,8 @@ class StackedMaddpg:
         [R, N, P] (each row in the layer order of nets.Layout) and `adam.actor.step`; alpha [R, N];
         `counter.*`; `rng.keys` (the buffer sampler's state with counter.samples); and `meta.*`
         (config JSON as uint8, obs_index, seeds) so that `from_state_dict` can rebuild the
-        learner alone. The replay buffer is included only when asked (~85 MB at paper-45).
+        learner alone. The replay buffer is included only when asked (~85 MB per run at
+        paper-45, copied; training's checkpoint takes views of it instead, to save memory).
         """
         R, N = self.R, self.N
         out: dict[str, Tensor] = {}
@@ -411,7 +412,7 @@ class StackedMaddpg:
         out["meta.obs_index"] = self.obs_index.cpu().clone()
         out["meta.seeds"] = torch.tensor(self.seeds, dtype=torch.int64)
         if include_buffer:
-            out.update({k: v.cpu() for k, v in self.buffer.state_dict().items()})
+            out.update({k: v.cpu().clone() for k, v in self.buffer.state_dict().items()})
         return out
 
     def load_state_dict(self, sd: Mapping[str, Tensor]) -> None:

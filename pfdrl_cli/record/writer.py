@@ -128,7 +128,7 @@ def canonical_safetensors(data: bytes) -> bytes:
     header = json.loads(data[8 : 8 + n])
     text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
     text += b" " * (-len(text) % 8)
-    return struct.pack("<Q", len(text)) + text + data[8 + n :]
+    return b"".join((struct.pack("<Q", len(text)), text, memoryview(data)[8 + n :]))  # one copy, not two
 
 
 # ---------------------------------------------------------------------------------------------
