@@ -50,14 +50,15 @@ def probe(run_dir: Path, envs: int) -> dict[str, float]:
     def q(joint: torch.Tensor) -> torch.Tensor:  # joint [N, B, 2N] -> Q [N, B]
         return learner._critic_tail(learner.mu.layers, learner._critic_pre(learner.mu, state_g, joint))
 
-    joint = pi.transpose(0, 1).reshape(1, B, 2 * N).expand(N, B, 2 * N).clone().requires_grad_(True)
+    joint = learner._joint(pi.transpose(0, 1)[None]).clone().requires_grad_(True)  # [N, B, 2N]
     q_pi = q(joint)
     grad = torch.autograd.grad(q_pi.sum(), joint)[0].view(N, B, N, 2)
-    own = torch.stack([grad[n, :, n] for n in range(N)])  # dQ_n / da_n [N, B, 2]
+    # dQ_n / da_n [N, B, 2]: a_n is block n of the joint action (raw) or block 0 (ego, own first)
+    own = torch.stack([grad[n, :, 0 if learner.ego else n] for n in range(N)])
     towards = a_near.transpose(0, 1) - pi
     cos = (own * towards).sum(-1) / (own.norm(dim=-1) * towards.norm(dim=-1) + 1e-9)
     with torch.no_grad():
-        j_near = a_near.reshape(1, B, 2 * N).expand(N, B, 2 * N)
+        j_near = learner._joint(a_near[None])
         return {"cos": float(cos.mean()), "|dQ/da|": float(own.norm(dim=-1).mean()),
                 "Q(pi)": float(q_pi.mean()), "Q(nearest)": float(q(j_near).mean()),
                 "Q(hover)": float(q(torch.zeros_like(j_near)).mean()), "|pi|": float(pi.norm(dim=-1).mean())}

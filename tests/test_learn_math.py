@@ -67,7 +67,8 @@ def hand_losses(sd: dict[str, torch.Tensor], batch: Batch, gamma: float, r: int 
                 actor_reg: float = 0.0, encoding: str = "raw") -> tuple[list[float], list[float]]:
     """Eqs 9-11 with a loop over agents, from the state dict alone (plus openai/maddpg's p_reg).
 
-    With the ego encoding, actor n and critic n both see encode(o_n) instead of o_n and s.
+    With the ego encoding, actor n and critic n both see encode(o_n) instead of o_n and s, and
+    critic n's action input is own first: (a_n, a_j for j != n in index order).
     """
     s, a, rew, s2, term = (t[r] for t in (batch.state, batch.action, batch.reward, batch.next_state, batch.terminated))
     idx = torch.as_tensor(OBS_INDEX)
@@ -78,14 +79,18 @@ def hand_losses(sd: dict[str, torch.Tensor], batch: Batch, gamma: float, r: int 
     critic, actor = [], []
     for n in range(N):
         view, view2 = (obs[n], obs2[n]) if encoding == "ego" else (s, s2)
-        q2 = mlp(layer_params(sd, "critic.target", r, n), torch.cat([view2, *a2], 1))[:, 0]
+
+        def joint(acts: list[torch.Tensor], n: int = n) -> list[torch.Tensor]:
+            return [acts[n]] + [acts[j] for j in range(N) if j != n] if encoding == "ego" else acts
+
+        q2 = mlp(layer_params(sd, "critic.target", r, n), torch.cat([view2, *joint(a2)], 1))[:, 0]
         y = rew[:, n] + gamma * (1 - term) * q2  # eq 9
-        q = mlp(layer_params(sd, "critic.eval", r, n), torch.cat([view, a.reshape(len(s), -1)], 1))[:, 0]
+        q = mlp(layer_params(sd, "critic.eval", r, n), torch.cat([view, *joint([a[:, j] for j in range(N)])], 1))[:, 0]
         critic.append(float(((y - q) ** 2).mean()))  # eq 10
         acts = [a[:, j] for j in range(N)]
         h = mlp(layer_params(sd, "actor.eval", r, n), obs[n])
         acts[n] = torch.tanh(h)
-        q_pi = mlp(layer_params(sd, "critic.eval", r, n), torch.cat([view, *acts], 1))
+        q_pi = mlp(layer_params(sd, "critic.eval", r, n), torch.cat([view, *joint(acts)], 1))
         actor.append(float(-q_pi.mean() + actor_reg * (h**2).mean()))  # eq 11 + regulariser
     return critic, actor
 

@@ -51,6 +51,11 @@ class StackedMaddpg:
         self.ego = cfg.obs_encoding == "ego"
         if self.ego and self.obs_dim != self.state_dim:
             raise ValueError("obs_encoding 'ego' needs o_n to be a permutation of the global state")
+        # ego: critic n's action input is own-first too, in o_n's UAV order ([n] + the others in
+        # index order), so row j of every critic's action weights means the same thing for every
+        # agent and a parameter average (eqs 14-15) mixes like with like.
+        self.uav_order = torch.as_tensor([[n] + [j for j in range(self.N) if j != n] for n in range(self.N)],
+                                         dtype=torch.int64, device=dev)  # [N, N]
         self.actor_layout = nets.Layout((self.obs_dim, *cfg.hidden, 2), self.G)
         self.critic_layout = nets.Layout((self.state_dim + 2 * self.N, *cfg.hidden, 1), self.G)
         # Each run draws its actors then its critics from a generator seeded by its seed only,
@@ -184,6 +189,18 @@ class StackedMaddpg:
         """[R, ...] -> [G, ...]: the same tensor for each of a run's N agents."""
         return t.unsqueeze(1).expand(self.R, self.N, *t.shape[1:]).reshape(self.G, *t.shape[1:])
 
+    def _joint(self, action: Tensor) -> Tensor:
+        """Critic action input [G, B, 2N] from the joint action [R, B, N, 2].
+
+        raw: (a_1..a_N) for every agent n, as eq 8 writes it; ego: (a_n, then a_j for j != n in
+        index order), the order of o_n's UAV block.
+        """
+        R, B, N = action.shape[0], action.shape[1], self.N
+        if not self.ego:
+            return self._expand(action.reshape(R, B, 2 * N))
+        own_first = action[:, :, self.uav_order.reshape(-1)].view(R, B, N, 2 * N)  # [r, b, n, (j, xy)]
+        return own_first.transpose(1, 2).reshape(self.G, B, 2 * N)
+
     def _per_agent(self, t: Tensor) -> Tensor:
         """[R, B, N, ...] -> [G, B, ...]."""
         return t.transpose(1, 2).reshape(self.G, t.shape[1], *t.shape[3:])
@@ -221,7 +238,7 @@ class StackedMaddpg:
             obs_next = self._obs(batch.next_state)
             a_next = torch.tanh(nets.forward(nets.views(self.theta_target, self.actor_layout),
                                              obs_next))  # a'_j = pi'_j(o'_j)
-            joint_next = self._expand(a_next.view(R, N, B, 2).transpose(1, 2).reshape(R, B, 2 * N))
+            joint_next = self._joint(a_next.view(R, N, B, 2).transpose(1, 2))
             mu_t = nets.views(self.mu_target, self.critic_layout)
             state_next = obs_next if self.ego else self._expand(batch.next_state)
             q_next = self._critic_tail(mu_t, self._critic_pre(mu_t, state_next, joint_next))
@@ -233,7 +250,7 @@ class StackedMaddpg:
                 y = reward + torch.pow(cfg.gamma, self._expand(batch.steps)) * not_done * q_next
         obs = self._obs(batch.state)
         return {"obs": obs, "state": obs if self.ego else self._expand(batch.state),
-                "joint_action": self._expand(batch.action.reshape(R, B, 2 * N)),
+                "joint_action": self._joint(batch.action),
                 "own_action": self._per_agent(batch.action), "y": y}
 
     def _losses(self, theta: nets.Layers, mu: nets.Stack, x: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
@@ -248,8 +265,11 @@ class StackedMaddpg:
         # detached (the actor loss never moves mu), and row n uses critic n only.
         h = nets.forward(theta, x["obs"])  # [G, B, 2] pre-tanh actor output
         pi = torch.tanh(h)
-        w_rnj = w0a.detach().reshape(R, N, N, 2, -1)  # [r, n, j, 2, H]
-        w_own = w_rnj.diagonal(dim1=1, dim2=2).permute(0, 3, 1, 2).reshape(G, 2, -1)  # j == n
+        if self.ego:  # own-first joint action: a_n is rows 0-1 for every agent
+            w_own = w0a.detach()[:, :2]
+        else:
+            w_rnj = w0a.detach().reshape(R, N, N, 2, -1)  # [r, n, j, 2, H]
+            w_own = w_rnj.diagonal(dim1=1, dim2=2).permute(0, 3, 1, 2).reshape(G, 2, -1)  # j == n
         pre_pi = torch.baddbmm(pre.detach(), pi - x["own_action"], w_own)
         frozen = [(w.detach(), b.detach()) for w, b in layers]
         actor_loss = -self._critic_tail(frozen, pre_pi).mean(1)
