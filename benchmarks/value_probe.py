@@ -10,6 +10,10 @@ cut at slot 200 changes G_t by < gamma^100 ~ 0.6% for t <= 100. The ratio Q / G 
 overestimation measure of Fujimoto et al. 2018 (TD3, Fig. 1). Also prints Q and the eq 9 target
 on the run's own replay buffer (the fit the critic is trained for). docs/learners.md has the
 numbers that made the buffer hold the actor's (unshielded) action.
+
+A run trained with `--shaping hover` learns Q'(s, a) = Q(s, a) - Phi(s) (potential-based
+shaping, Phi(s) = hover_reward(s) / (1 - gamma)); the probe adds Phi(s_t) back before comparing
+with G_t of eq 7's reward (the buffer columns stay in the shaped units the critic is fit to).
 """
 
 from __future__ import annotations
@@ -34,9 +38,10 @@ def probe(run_dir: Path, envs: int, horizon: int) -> dict[str, float]:
     cfg, N = learner.config, learner.N
     env = UavMecEnv(sc, num_envs=envs, seed=0)
     obs = env.reset(env_seeds=np.arange(2_000_000, 2_000_000 + envs))
-    states, actions, rewards = [], [], []
+    states, actions, rewards, phi = [], [], [], []
     for _ in range(sc.episode_slots):
         states.append(env.state())
+        phi.append(env.hover_reward() / (1.0 - cfg.gamma) if cfg.shaping == "hover" else np.zeros((envs, N)))
         a = learner.act(obs[None])[0]
         actions.append(a)
         executed = shield_actions(env.uav_xy, a, sc) if cfg.shield == "map" else a
@@ -49,12 +54,12 @@ def probe(run_dir: Path, envs: int, horizon: int) -> dict[str, float]:
         acc = r[t] + cfg.gamma * acc
         g[t] = acc
     s = torch.as_tensor(np.array(states[:horizon]), dtype=torch.float32).reshape(1, -1, learner.state_dim)
-    a = torch.as_tensor(np.array(actions[:horizon]), dtype=torch.float32).reshape(1, -1, N * 2)
+    a = torch.as_tensor(np.array(actions[:horizon]), dtype=torch.float32).reshape(1, -1, N, 2)
     with torch.no_grad():
         obs_g = learner._obs(s)
         state_g = obs_g if learner.ego else learner._expand(s)
-        q = learner._critic_tail(learner.mu.layers, learner._critic_pre(learner.mu, state_g, learner._expand(a)))
-        q = q.view(N, horizon, envs).permute(1, 2, 0).numpy()  # [t, E, N]
+        q = learner._critic_tail(learner.mu.layers, learner._critic_pre(learner.mu, state_g, learner._joint(a)))
+        q = q.view(N, horizon, envs).permute(1, 2, 0).numpy() + np.array(phi[:horizon])  # [t, E, N]
         idx = learner.buffer.sample_indices(learner.keys, 987_654, 2048)
         x = learner._prepare(learner.buffer.sample(idx))
         q_buf = learner._critic_tail(learner.mu.layers, learner._critic_pre(learner.mu, x["state"], x["joint_action"]))

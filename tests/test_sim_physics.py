@@ -142,6 +142,34 @@ def test_step_reward_equals_eq7_recomputed_and_penalty_counted():
         assert np.array_equal(ph.associate(g, sc.users_per_uav), info["served"])
 
 
+def test_hover_reward_is_the_step_reward_of_staying_put_and_a_function_of_the_positions():
+    """`hover_reward(s)` (the potential of `--shaping hover`) is what a slot of hovering at s earns:
+    a zero-action step's reward at the positions after it (users moved, UAVs did not)."""
+    sc = load_scenario("paper-45")
+    env = UavMecEnv(sc, num_envs=2, seed=3)
+    env.reset()
+    rng = np.random.default_rng(1)
+    for t in range(40):
+        a = np.zeros((2, 4, 2)) if t % 2 else rng.uniform(-0.5, 0.5, size=(2, 4, 2))
+        _, r, _, info = env.step(a)
+        expect = ph.hover_reward(env.uav_xy, env.user_xy, sc)
+        if t % 2:
+            assert (info["violations"] == 0).all()
+            np.testing.assert_array_equal(r, expect)
+        flight = np.mean(info["energy_flight_j"] / sc.energy_max_j, axis=1, keepdims=True)
+        np.testing.assert_allclose(r, expect - flight - sc.penalty * info["violations"], rtol=0, atol=1e-12)
+    # by hand for one UAV right above its only user: R = B log2(1 + p rho0 / (H^2 sigma2))
+    one = load_scenario("paper-30")
+    uav, user = np.array([[[50.0, 50.0]] * 4]), np.full((1, one.num_users, 2), 50.0)
+    rate = ph.uav_rates(ph.associate(ph.channel_gain(ph.horizontal_distance(uav, user), one.altitude_m, one.rho0),
+                                     one.users_per_uav),
+                        np.full((1, one.num_users), math.log2(1 + one.user_power_w * one.rho0
+                                                              / (one.altitude_m**2 * one.noise_w))),
+                        one.bandwidth_hz, one.num_uavs)[0]
+    own = rate / one.rate_max_bps - ph.compute_energy_j(rate, one) / one.energy_max_j
+    np.testing.assert_allclose(ph.hover_reward(uav, user, one), np.broadcast_to(own.mean(1, keepdims=True), (1, 4)))
+
+
 def test_observation_is_normalised_gather_of_state():
     sc = load_scenario("paper-30")
     env = UavMecEnv(sc, num_envs=2, seed=1)

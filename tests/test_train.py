@@ -277,3 +277,37 @@ def test_a_batch_resumes_as_one_learner_exactly_and_refuses_runs_stopped_apart(t
     list(train(_batch_spec(apart[1:], (1,), 3)))
     with pytest.raises(UsageError, match="not checkpointed together"):
         list(train(_batch_spec(apart, (0, 1), 6, resume=True)))
+
+
+def test_hover_shaping_adds_gamma_phi_next_minus_phi_to_the_stored_rewards_only(tmp_path: Path, capsys):
+    """`--shaping hover` stores r + gamma Phi(s') - Phi(s) with Phi(s) = hover_reward(s) / (1 - gamma),
+    Phi a function of the stored state alone (Ng et al. 1999); the log keeps eq 7's reward."""
+    from safetensors.numpy import load_file
+
+    from pfdrl_cli.sim import load_scenario
+    from pfdrl_cli.sim import physics as ph
+
+    sc, gamma = load_scenario("smoke"), 0.9
+    runs = {}
+    for shaping in ("none", "hover"):  # 4 episodes = 80 slots < the 100-step warm-up: no update, same actions
+        d = tmp_path / shaping
+        code, _ = _train(capsys, "--episodes", "4", "--shaping", shaping, "--gamma", str(gamma), "--out", str(d),
+                         "--record", "all")
+        assert code == 0
+        runs[shaping] = load_file(str(d / "resume.safetensors"))
+    a, b = runs["none"], runs["hover"]
+    for k in ("buffer.state", "buffer.next_state", "buffer.action"):
+        assert np.array_equal(a[k], b[k])
+    assert a["buffer.reward"].shape == (1, 80, sc.num_uavs)
+
+    def phi(state: np.ndarray) -> np.ndarray:  # [T, S] normalised -> [T, N]
+        xy = (state.astype(np.float64) + 1.0) * (sc.area_m / 2.0)
+        N = sc.num_uavs
+        return ph.hover_reward(xy[:, : 2 * N].reshape(-1, N, 2), xy[:, 2 * N :].reshape(-1, sc.num_users, 2),
+                               sc) / (1.0 - gamma)
+
+    s, s_next = a["buffer.state"][0], a["buffer.next_state"][0]
+    expect = a["buffer.reward"][0] + gamma * phi(s_next) - phi(s)
+    np.testing.assert_allclose(b["buffer.reward"][0], expect, rtol=0, atol=2e-4)
+    assert np.abs(b["buffer.reward"] - a["buffer.reward"]).max() > 1e-2  # the shaping is not ~0 here
+    assert np.array_equal(_returns(tmp_path / "none"), _returns(tmp_path / "hover"))  # the log: eq 7

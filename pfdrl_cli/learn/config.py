@@ -20,6 +20,7 @@ PERSONALIZE = ("target", "eval")
 SHIELDS = ("map", "off")  # mirrors pfdrl_cli.sim.shield.SHIELDS (no sim import here)
 INITS = ("shared", "independent")
 ENCODINGS = ("raw", "ego")  # mirrors pfdrl_cli.learn.encoding.ENCODINGS (no torch import here)
+SHAPINGS = ("none", "hover")
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,7 @@ class LearnerConfig:
     alpha_init: float = 0.5  # alpha_n at start (apf-maddpg)
     agent_init: str = "shared"  # one initial actor / critic per run for all N agents (FedAvg) | one each
     obs_encoding: str = "raw"  # network input: o_n as is | egocentric, users sorted by distance
+    shaping: str = "none"  # potential-based reward shaping of the learner's reward (none: eq 7 as is)
     shield: str = "map"  # project actions onto moves that keep 6c-6e (pfdrl_cli/sim/shield.py)
     device: str = "cpu"
 
@@ -77,6 +79,9 @@ class LearnerConfig:
         _choice("shield", self.shield, SHIELDS)
         _choice("obs_encoding", self.obs_encoding, ENCODINGS)
         _choice("agent_init", self.agent_init, INITS)
+        _choice("shaping", self.shaping, SHAPINGS)
+        if self.shaping != "none" and self.gamma >= 1.0:
+            _bad("gamma", self.gamma, f"< 1 with shaping {self.shaping} (its potential is r / (1 - gamma))")
         for name in ("lr_actor", "lr_critic", "tau", "batch_size", "buffer_size", "update_every",
                      "updates_per_step", "aggregate_every", "noise_decay_episodes", "n_step"):
             if getattr(self, name) <= 0:
@@ -190,6 +195,8 @@ HELP: dict[str, str] = {
                   "common model) | independent (one draw per agent).",
     "obs_encoding": "Network input encoding of o_n: raw (as the paper) | ego (relative to the UAV, users "
                     "sorted by distance).",
+    "shaping": "Learner reward: none (eq 7) | hover (eq 7 + gamma Phi(s') - Phi(s), Phi(s) = the reward of "
+               "hovering at s forever; potential-based, so the optimal policy is unchanged).",
     "shield": "Action shield: map (keep moves inside the area, out of safe zones, psi apart) | off (the raw actor).",
     "device": "Torch device: cpu | cuda[:K].",
 }

@@ -98,6 +98,10 @@ class UavMecEnv:
         """Global state s [E, state_dim] for centralised critics."""
         return ph.global_state(self._uav_xy, self._user_xy, self.scenario.area_m)
 
+    def hover_reward(self) -> np.ndarray:
+        """[E, N] eq 7's reward for a slot spent hovering at the current positions (no violation)."""
+        return ph.hover_reward(self._uav_xy, self._user_xy, self.scenario)
+
     def observe(self) -> np.ndarray:
         """o [E, N, obs_dim]: a gather of the global state (section III-A-1)."""
         return self.state()[:, self.obs_index]
@@ -132,10 +136,7 @@ class UavMecEnv:
         moved_m = np.hypot(new[..., 0] - old[..., 0], new[..., 1] - old[..., 1])
         self._uav_xy = new
         self._user_xy = ph.move_users(self._user_xy, self._user_step[:, self.t], sc.area_m)
-        gain = ph.channel_gain_sq(ph.squared_distance(new, self._user_xy), sc.altitude_m, sc.rho0)
-        served = ph.associate(gain, sc.users_per_uav)
-        se_served = ph.served_spectral_efficiency(gain, served, sc)
-        rate, user_rate = ph.uav_rates(served, se_served, sc.bandwidth_hz, sc.num_uavs)
+        served, rate, user_rate = ph.serve(new, self._user_xy, sc)
         e_flight = ph.flight_energy_j(moved_m, sc)
         e_compute = ph.compute_energy_j(rate, sc)
         violations = flags.sum(axis=-1).astype(np.int64)

@@ -127,6 +127,24 @@ def served_spectral_efficiency(gain: np.ndarray, served: np.ndarray, sc: Scenari
     return np.where(served >= 0, spectral_efficiency(g, sc.user_power_w, sc.noise_w), 0.0)
 
 
+def serve(uav_xy: np.ndarray, user_xy: np.ndarray, sc: Scenario) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eqs 1-3 at given positions: (served [E, M], R_n [E, N], per-user rate [E, M])."""
+    gain = channel_gain_sq(squared_distance(uav_xy, user_xy), sc.altitude_m, sc.rho0)
+    served = associate(gain, sc.users_per_uav)
+    rate, user_rate = uav_rates(served, served_spectral_efficiency(gain, served, sc), sc.bandwidth_hz, sc.num_uavs)
+    return served, rate, user_rate
+
+
+def hover_reward(uav_xy: np.ndarray, user_xy: np.ndarray, sc: Scenario) -> np.ndarray:
+    """[E, N] the eq 7 reward of a slot at these positions with no move and no violation.
+
+    The rate and compute-energy part of eq 7: a step's reward is this at the positions after the
+    step (UAVs moved, then users) minus the flight energy and penalties of its moves.
+    """
+    _, rate, _ = serve(uav_xy, user_xy, sc)
+    return reward(rate, compute_energy_j(rate, sc), np.zeros(rate.shape, dtype=np.int64), sc)
+
+
 def flight_energy_j(distance_m: np.ndarray, sc: Scenario) -> np.ndarray:
     """Eq 4: E^f = kappa v^2 with kappa = 0.5 M t and v = distance / slot length."""
     v = distance_m / sc.slot_s
