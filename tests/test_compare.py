@@ -77,7 +77,7 @@ def test_batched_seeds_equal_runs_alone(tmp_path: Path, capsys):
 
 
 def _synthetic(tmp_path: Path, algo: str, seed: int, level: float, t_conv: int, alpha: float | None = None,
-               local_share: list[float] | None = None) -> None:
+               local_share: list[float] | None = None, alpha_trace: np.ndarray | None = None) -> None:
     cell = Cell("paper-30", "paper-30", None, None, algo, alpha, seed, 200, "cpu")
     d = cell.run_dir(tmp_path)
     d.mkdir(parents=True)
@@ -85,7 +85,25 @@ def _synthetic(tmp_path: Path, algo: str, seed: int, level: float, t_conv: int, 
     eps = [{"episode": t, "return": [curve[t]] * 4, "avg_rate_bps": 1e7, "energy_j": [1.0] * 4,
             "violations": [0] * 4} for t in range(200)]
     local = None if local_share is None else np.outer(curve, local_share)
-    write_results(d, cell, eps, 1.0, {}, local_return=local)
+    extra = {} if alpha_trace is None else {"alpha": alpha_trace.tolist()}
+    write_results(d, cell, eps, 1.0, extra, local_return=local)
+
+
+def test_report_shows_the_learned_alpha_of_apf_maddpg_over_training(tmp_path: Path, capsys):
+    for s in range(2):
+        _synthetic(tmp_path, "maddpg", s, 100.0, 150)
+        trace = np.tile(np.linspace(0.5, 0.5 + 0.4 * (s + 1) / 2, 200)[:, None], (1, 4))  # to 0.7 and 0.9
+        trace[:, 3] = 0.5  # one agent keeps alpha_init
+        _synthetic(tmp_path, "apf-maddpg", s, 101.0, 150, alpha_trace=trace)
+    assert main(["compare", "--from", str(tmp_path), "--out", str(tmp_path / "rep"), "--json", "--no-figures"]) == 0
+    st = json.loads(capsys.readouterr().out)["scenarios"]["paper-30"]["algorithms"]["apf-maddpg"]
+    ab = st["alpha_blocks"]
+    assert ab["episode"][0] == 0 and ab["episode"][-1] == 199
+    assert ab["mean"][0] == pytest.approx(0.5) and ab["min"][-1] == pytest.approx(0.5)
+    assert ab["max"][-1] == pytest.approx(0.9) and ab["mean"][-1] == pytest.approx((0.7 * 3 + 0.9 * 3 + 1.0) / 8)
+    assert st["alpha_final"] == pytest.approx([0.8, 0.8, 0.8, 0.5])
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "Learned alpha_n of apf-maddpg" in md and "| 0.72 [0.50, 0.90] |" in md
 
 
 def test_report_from_result_files_gives_known_gains(tmp_path: Path, capsys):

@@ -73,9 +73,20 @@ def _group_stats(runs: list[RunResult], convergence: str, target: float | None) 
         "algo": runs[0].cell.algo,
         "alpha": runs[0].cell.alpha,
     }
-    if runs[0].alpha_trace is not None:
-        out["alpha_final"] = np.mean([r.alpha_trace[-1] for r in runs if r.alpha_trace is not None], axis=0).tolist()
+    traces = [np.asarray(r.alpha_trace, dtype=np.float64) for r in runs if r.alpha_trace is not None]
+    if traces:  # apf-maddpg: alpha_n [T, N] per seed
+        out["alpha_final"] = np.mean([t[-1] for t in traces], axis=0).tolist()
+        out["alpha_blocks"] = _alpha_blocks(traces)
     return out
+
+
+def _alpha_blocks(traces: list[np.ndarray]) -> dict[str, list[float]]:
+    """The learned alpha (mean over agents and seeds, and its min / max over them) at 10 points."""
+    T = min(len(t) for t in traces)
+    at = sorted({0, *range(T // 10 - 1, T, max(T // 10, 1))})
+    stack = np.stack([t[:T] for t in traces])  # [seeds, T, N]
+    return {"episode": at, "mean": stack[:, at].mean((0, 2)).tolist(), "min": stack[:, at].min((0, 2)).tolist(),
+            "max": stack[:, at].max((0, 2)).tolist()}
 
 
 def _pair(new: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
@@ -257,6 +268,14 @@ def render_markdown(report: dict[str, Any], command: str = "", wall_s: float | N
                 lines.append(f"| {a} ({ratio}) | {fr['label']} | {fr['n']} | {fr['mean']:.2f} "
                              f"[{fr['ci_low']:.2f}, {fr['ci_high']:.2f}] | {gain} |")
             lines.append("")
+        learned = {lb: st for lb, st in s["algorithms"].items() if st.get("alpha_blocks")}
+        for label, st in learned.items():
+            ab = st["alpha_blocks"]
+            lines += [f"Learned alpha_n of {label} (APFL; mean over agents and seeds, [min, max]):", "",
+                      "| episode | " + " | ".join(str(e) for e in ab["episode"]) + " |",
+                      "| --- |" + " --- |" * len(ab["episode"]),
+                      "| alpha | " + " | ".join(f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi
+                                              in zip(ab["mean"], ab["min"], ab["max"], strict=True)) + " |", ""]
     return "\n".join(lines) + "\n"
 
 
