@@ -7,7 +7,9 @@ At Algorithm 1's cadence (one update per env step, batch 256) on `paper-45` (4 U
 both learners on the same simulator with identical sizes. Prints, in one run: the machine's
 fp32 matmul peak, time per update and updates/s, the update's achieved GFLOP/s, training env
 steps/s, and the wall time of one 200-slot episode for each preset. Each number is the best
-of `--trials` (the machine may be shared; the load average is printed).
+of `--trials` (the machine may be shared; the load average is printed). The stacked learner
+runs the paper's learner here (eq 7's reward, raw o_n: `SAME_AS_NAIVE`), the same work as the
+per-agent loop; the per-preset episode times use the defaults (ego inputs, shaping).
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ from naive_maddpg import NaiveMaddpg  # noqa: E402
 
 from pfdrl_cli.learn import PRESETS, LearnerConfig, StackedMaddpg  # noqa: E402
 from pfdrl_cli.sim import UavMecEnv, load_scenario  # noqa: E402
+
+SAME_AS_NAIVE = {"shaping": "none", "obs_encoding": "raw"}  # what benchmarks/naive_maddpg.py computes
 
 
 def best_of(trials: int, fn: Callable[[], float]) -> float:
@@ -64,7 +68,8 @@ def filled(learner: StackedMaddpg, naive: NaiveMaddpg | None, env: UavMecEnv, co
     E, N, S = count, env.scenario.num_uavs, env.state_dim
     s, a = rng.uniform(-1, 1, (E, S)), rng.uniform(-1, 1, (E, N, 2))
     r, s2 = rng.normal(size=(E, N)), rng.uniform(-1, 1, (E, S))
-    learner.observe(s[None], a[None], r[None], s2[None], np.zeros((1, E)))
+    zero = np.zeros((1, E, N))  # synthetic data: any potential will do (it only shifts the rewards)
+    learner.observe(s[None], a[None], r[None], s2[None], np.zeros((1, E)), hover=zero, next_hover=zero)
     if naive is not None:
         naive.observe(s[:, env.obs_index], s, a, r, s2[:, env.obs_index], s2)
 
@@ -76,11 +81,13 @@ def stacked_steps(learner: StackedMaddpg, env: UavMecEnv, slots: int) -> float:
 
     def one() -> None:
         nonlocal obs
-        s = env.state()
+        s, hover = env.state(), env.hover_reward()[None] if learner.config.shaping == "hover" else None
         a = learner.act(obs[None], 0.1, rng)[0]
         obs, r, done, info = env.step(a)
         steps[0] += 1
-        learner.observe(s[None], a[None], r[None], env.state()[None], info["terminated"][None])
+        next_hover = env.hover_reward()[None] if hover is not None else None
+        learner.observe(s[None], a[None], r[None], env.state()[None], info["terminated"][None],
+                        hover=hover, next_hover=next_hover)
         learner.maybe_update(steps[0])
         if done[0]:
             obs = env.reset()
@@ -118,7 +125,7 @@ def main() -> None:
         return
     sc = load_scenario(args.scenario)
     env = UavMecEnv(sc, 1, seed=0)
-    cfg = LearnerConfig.from_preset("paper", algo="pf-maddpg", warmup_steps=0)
+    cfg = LearnerConfig.from_preset("paper", algo="pf-maddpg", warmup_steps=0, **SAME_AS_NAIVE)
     learner = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=[0])
     naive = NaiveMaddpg(sc.num_uavs, env.obs_dim, env.state_dim, batch_size=cfg.batch_size)
     filled(learner, naive, env, 2000)
@@ -157,7 +164,7 @@ def grid(trials: int, updates: int, threads: int) -> None:
         for M in GRID_M:
             sc = load_scenario("paper-45", num_uavs=N, num_users=M, obstacles=[])
             env = UavMecEnv(sc, 1, seed=0)
-            cfg = LearnerConfig.from_preset("paper", algo="pf-maddpg", warmup_steps=0)
+            cfg = LearnerConfig.from_preset("paper", algo="pf-maddpg", warmup_steps=0, **SAME_AS_NAIVE)
             learner = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=[0])
             filled(learner, None, env, 2000)
             t = best_of(trials, lambda lr=learner: timed(lambda: lr.maybe_update(1), max(updates // 4, 20)))

@@ -177,8 +177,7 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
             obs = env.reset(env_seeds=seeds)
             learner.begin_episode()
             state = env.state()
-            if cfg.shaping == "hover":
-                phi = env.hover_reward() / (1.0 - cfg.gamma)
+            hover = env.hover_reward() if cfg.shaping == "hover" else None  # eq 7 of hovering at s [R*E, N]
             for r, b in zip(runs, buffers, strict=True):
                 sl = slice(r.index * E, (r.index + 1) * E)
                 b.begin(np.arange(first, first + E), seeds[sl], "train", env.uav_xy[sl], env.user_xy[sl])
@@ -202,21 +201,17 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
                 flat_action = action.reshape(R * E, N, 2)
                 obs, reward, done, info = env.step(flat_action)
                 next_state = env.state()
-                learn_reward = reward
-                if cfg.shaping == "hover":
-                    # Potential-based shaping (Ng, Harada & Russell 1999): r + gamma Phi(s') - Phi(s)
-                    # leaves the optimal policy of the discounted MDP unchanged. Phi(s) = the value
-                    # of hovering at s forever with the users standing still, so the learner's
-                    # values are relative to hovering, and a move's gain shows in its own reward
-                    # instead of only in bootstrapped values ~50x its size (docs/learners.md).
-                    # The logged reward and every reported return stay eq 7's.
-                    zero = np.zeros(reward.shape, dtype=np.int64)
-                    phi_next = ph.reward(info["rate_bps"], info["energy_compute_j"], zero, sc) / (1.0 - cfg.gamma)
-                    learn_reward = reward + cfg.gamma * phi_next - phi
-                    phi = phi_next
-                learner.observe(state.reshape(R, E, -1), actor_action, learn_reward.reshape(R, E, N),
+                next_hover = None
+                if hover is not None:  # the shaping potential at s' (learner.observe); the log keeps eq 7
+                    # = env.hover_reward() now (the step's rate is at s'), without a second association
+                    no_violation = np.zeros(reward.shape, dtype=np.int64)
+                    next_hover = ph.reward(info["rate_bps"], info["energy_compute_j"], no_violation, sc)
+                learner.observe(state.reshape(R, E, -1), actor_action, reward.reshape(R, E, N),
                                 next_state.reshape(R, E, -1), info["terminated"].reshape(R, E),
-                                info["truncated"].reshape(R, E))
+                                info["truncated"].reshape(R, E),
+                                None if hover is None else hover.reshape(R, E, N),
+                                None if next_hover is None else next_hover.reshape(R, E, N))
+                hover = next_hover
                 state = next_state
                 env_steps += 1
                 m = learner.maybe_update(env_steps)

@@ -70,8 +70,8 @@ def test_observations_rebuilt_from_states_equal_the_env_observations() -> None:
     from pfdrl_cli.learn import LearnerConfig, StackedMaddpg
     env = UavMecEnv(load_scenario("smoke"), num_envs=3, seed=4)
     obs = env.reset()
-    learner = StackedMaddpg(LearnerConfig.from_preset("smoke"), env.obs_index, env.state_dim)
-    s = torch.as_tensor(env.state(), dtype=torch.float32)[None]  # [1, E, S]
+    learner = StackedMaddpg(LearnerConfig.from_preset("smoke", obs_encoding="raw"), env.obs_index, env.state_dim)
+    s = torch.as_tensor(env.state(), dtype=torch.float32)[None]  # [1, E, S] (raw: the gather itself)
     got = learner._obs(s).reshape(env.scenario.num_uavs, 3, -1).transpose(0, 1)
     assert torch.equal(got, torch.as_tensor(obs, dtype=torch.float32))
 

@@ -21,7 +21,10 @@ S = 2 * N + 2 * M
 
 
 def make(seeds: tuple[int, ...] = (0,), fill: int = 300, data_seed: int = 7, **kw: object) -> StackedMaddpg:
-    cfg = LearnerConfig.from_preset("smoke", **{"warmup_steps": 0, "update_every": 1, "hidden": (16, 16), **kw})
+    # The update math on synthetic data: eq 7's rewards as given (no shaping potential to pass)
+    # and raw inputs unless a test asks for another encoding.
+    cfg = LearnerConfig.from_preset("smoke", **{"warmup_steps": 0, "update_every": 1, "hidden": (16, 16),
+                                               "shaping": "none", "obs_encoding": "raw", **kw})
     learner = StackedMaddpg(cfg, OBS_INDEX, S, seeds=seeds)
     rng = np.random.default_rng(data_seed)
     R = len(seeds)
@@ -335,7 +338,7 @@ def test_checkpoints_without_an_encoding_field_load_as_raw() -> None:
 
 
 def test_n_step_transitions_by_hand_with_truncation_and_termination() -> None:
-    cfg = LearnerConfig.from_preset("smoke", n_step=3, gamma=0.5, hidden=(8,))
+    cfg = LearnerConfig.from_preset("smoke", n_step=3, gamma=0.5, hidden=(8,), shaping="none")
     learner = StackedMaddpg(cfg, OBS_INDEX, S, seeds=(0,))
     T = 5  # one 5-slot episode, 1 run, 2 envs; env 1 terminates at slot 1
     states = [np.full((1, 2, S), float(t)) for t in range(T + 1)]

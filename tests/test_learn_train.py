@@ -37,11 +37,12 @@ def test_pf_maddpg_learns_on_smoke() -> None:
     for episode in range(100):
         obs, done = env.reset(), np.zeros(1, dtype=bool)
         while not done[0]:
-            state = env.state()
+            state, hover = env.state(), env.hover_reward()  # the default shaping's potential at s
             action = learner.act(obs[None], cfg.noise_std(episode), rng, uniform=learner.warming_up(steps))[0]
             obs, reward, done, info = env.step(action)
             steps += 1
-            learner.observe(state[None], action[None], reward[None], env.state()[None], info["terminated"][None])
+            learner.observe(state[None], action[None], reward[None], env.state()[None], info["terminated"][None],
+                            hover=hover[None], next_hover=env.hover_reward()[None])
             m = learner.maybe_update(steps)
             if m is not None:
                 metrics.append(m)
@@ -70,9 +71,10 @@ def test_trained_critics_predict_the_return_the_greedy_policy_earns(algo: str, t
     long = load_scenario("smoke", episode_slots=120)  # G_t for t < 20 then sees ~100 slots (0.95^100 ~ 0.006)
     env = UavMecEnv(long, num_envs=16)
     obs = env.reset(np.arange(5000, 5016))
-    states, actions, rewards = [], [], []
+    states, actions, rewards, hovers = [], [], [], []
     for _ in range(long.episode_slots):
         states.append(env.state())
+        hovers.append(env.hover_reward())
         a = learner.act(obs[None])[0]
         actions.append(a)
         obs, r, _, _ = env.step(shield_actions(env.uav_xy, a, long))
@@ -83,9 +85,12 @@ def test_trained_critics_predict_the_return_the_greedy_policy_earns(algo: str, t
         if t < 20:
             g[t] = acc
     s = torch.as_tensor(np.array(states[:20]), dtype=torch.float32).reshape(1, -1, learner.state_dim)
-    a = torch.as_tensor(np.array(actions[:20]), dtype=torch.float32).reshape(1, -1, 2 * SC.num_uavs)
+    a = torch.as_tensor(np.array(actions[:20]), dtype=torch.float32).reshape(1, -1, SC.num_uavs, 2)
     with torch.no_grad():
         state_g = learner._obs(s) if learner.ego else learner._expand(s)
-        q = learner._critic_tail(learner.mu.layers, learner._critic_pre(learner.mu, state_g, learner._expand(a)))
+        q = learner._critic_tail(learner.mu.layers, learner._critic_pre(learner.mu, state_g, learner._joint(a)))
+    q = q.view(SC.num_uavs, 20, 16).permute(1, 2, 0).numpy()  # [t, E, N]
+    if learner.config.shaping == "hover":  # the critic learns Q - Phi(s) (potential-based shaping)
+        q = q + np.array(hovers[:20]) / (1.0 - learner.config.gamma)
     ratio = float(q.mean() / g.mean())
     assert 0.75 < ratio < 1.3, (algo, float(q.mean()), float(g.mean()))

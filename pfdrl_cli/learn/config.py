@@ -50,8 +50,8 @@ class LearnerConfig:
     apf_lr: float = 0.01  # eta of the adaptive alpha (apf-maddpg)
     alpha_init: float = 0.5  # alpha_n at start (apf-maddpg)
     agent_init: str = "shared"  # one initial actor / critic per run for all N agents (FedAvg) | one each
-    obs_encoding: str = "raw"  # network input: o_n as is | egocentric, users sorted by distance
-    shaping: str = "none"  # potential-based reward shaping of the learner's reward (none: eq 7 as is)
+    obs_encoding: str = "ego"  # network input: egocentric, users sorted by distance | o_n as is (raw)
+    shaping: str = "hover"  # potential-based shaping of the learner's reward (none: eq 7 as is)
     shield: str = "map"  # project actions onto moves that keep 6c-6e (pfdrl_cli/sim/shield.py)
     device: str = "cpu"
 
@@ -80,8 +80,6 @@ class LearnerConfig:
         _choice("obs_encoding", self.obs_encoding, ENCODINGS)
         _choice("agent_init", self.agent_init, INITS)
         _choice("shaping", self.shaping, SHAPINGS)
-        if self.shaping != "none" and self.gamma >= 1.0:
-            _bad("gamma", self.gamma, f"< 1 with shaping {self.shaping} (its potential is r / (1 - gamma))")
         for name in ("lr_actor", "lr_critic", "tau", "batch_size", "buffer_size", "update_every",
                      "updates_per_step", "aggregate_every", "noise_decay_episodes", "n_step"):
             if getattr(self, name) <= 0:
@@ -94,6 +92,8 @@ class LearnerConfig:
         for name in ("gamma", "tau", "alpha", "alpha_init"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 _bad(name, getattr(self, name), "in [0, 1]")
+        if self.shaping != "none" and self.gamma >= 1.0:
+            _bad("gamma", self.gamma, f"< 1 with shaping {self.shaping} (its potential is r / (1 - gamma))")
         if (not isinstance(self.hidden, tuple) or not self.hidden
                 or any(isinstance(h, bool) or not isinstance(h, int) or h <= 0 for h in self.hidden)):
             _bad("hidden", self.hidden, "a non-empty list of positive integers")
@@ -146,8 +146,10 @@ def _choice(name: str, value: str, allowed: tuple[str, ...]) -> None:
 
 
 # What a config written before a field existed meant by leaving it out (runs being resumed,
-# checkpoints being loaded): earlier versions trained raw inputs from independent inits.
-LEGACY_DEFAULTS: dict[str, Any] = {"obs_encoding": "raw", "agent_init": "independent", "n_step": 1}
+# checkpoints being loaded): earlier versions trained raw inputs from independent inits on
+# eq 7's reward as it is.
+LEGACY_DEFAULTS: dict[str, Any] = {"obs_encoding": "raw", "agent_init": "independent", "n_step": 1,
+                                   "shaping": "none"}
 
 
 # Presets are override dicts on top of the dataclass defaults (docs/learners.md has their cost).

@@ -137,8 +137,17 @@ class StackedMaddpg:
         return env_steps < self.config.warmup_steps
 
     def observe(self, state: np.ndarray, action: np.ndarray, reward: np.ndarray,
-                next_state: np.ndarray, terminated: np.ndarray, truncated: np.ndarray | None = None) -> None:
+                next_state: np.ndarray, terminated: np.ndarray, truncated: np.ndarray | None = None,
+                hover: np.ndarray | None = None, next_hover: np.ndarray | None = None) -> None:
         """Store E transitions per run (shapes in the module doc); `terminated` is 0 on time limits.
+
+        shaping = "hover" (potential-based, Ng, Harada & Russell 1999) stores r + gamma Phi(s') -
+        Phi(s) with Phi(s) = hover_reward(s) / (1 - gamma) (0 after a termination): `hover` and
+        `next_hover` [R, E, N] are eq 7's reward of a slot spent hovering at s and at s'
+        (`UavMecEnv.hover_reward`). Phi is the value of hovering at s forever with the users
+        standing still, so the critics learn values relative to hovering and a move's gain
+        appears in its own reward rather than only in bootstrapped values ~50x its size; the
+        optimal policy of the discounted problem does not change (docs/learners.md).
 
         With n_step = k > 1, a transition is stored once its k-slot return is known: (s_t, a_t,
         sum_{i<k} gamma^i r_{t+i}, s_{t+k}, steps = k), rewards after a termination excluded.
@@ -147,6 +156,13 @@ class StackedMaddpg:
         termination). The E envs of a batch must end their episodes together; between episodes
         nothing is pending, so checkpoints taken there hold the learner's whole state.
         """
+        if self.config.shaping == "hover":
+            if hover is None or next_hover is None:
+                raise ValueError("shaping 'hover' needs hover and next_hover (UavMecEnv.hover_reward)")
+            gamma = self.config.gamma
+            alive = 1.0 - np.asarray(terminated, dtype=np.float64)[..., None]
+            phi, next_phi = np.asarray(hover) / (1.0 - gamma), np.asarray(next_hover) / (1.0 - gamma)
+            reward = np.asarray(reward, dtype=np.float64) + gamma * (alive * next_phi) - phi
         if self.config.n_step == 1:
             self.buffer.add(state, action, reward, next_state, terminated)
             return
