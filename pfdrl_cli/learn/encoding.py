@@ -12,6 +12,7 @@ docs/learners.md has the measurement that motivated it.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 ENCODINGS = ("raw", "ego")  # mirrored in LearnerConfig (which imports no torch)
@@ -21,7 +22,8 @@ def encode(o: torch.Tensor, num_uavs: int, kind: str) -> torch.Tensor:
     """o [..., obs_dim] (layout of physics.observation_index) -> network input [..., obs_dim].
 
     ego: [own xy (2), others - own (2 (N-1), UAV order kept), users - own (2 M, nearest first)].
-    Ties in distance keep index order (stable sort), so the encoding is deterministic.
+    The sort is deterministic; exact ties in distance (measure zero for these positions) are
+    broken by the sort algorithm, not by user index.
     """
     if kind == "raw":
         return o
@@ -29,6 +31,15 @@ def encode(o: torch.Tensor, num_uavs: int, kind: str) -> torch.Tensor:
     own = o[..., :2]
     others = o[..., 2:n2].unflatten(-1, (num_uavs - 1, 2)) - own.unsqueeze(-2)
     users = o[..., n2:].unflatten(-1, (-1, 2)) - own.unsqueeze(-2)  # [..., M, 2]
-    order = users.pow(2).sum(-1).argsort(dim=-1, stable=True)  # [..., M]
+    order = _nearest_first(users.pow(2).sum(-1))  # [..., M]
     users = users.gather(-2, order.unsqueeze(-1).expand(users.shape))
     return torch.cat([own, others.flatten(-2), users.flatten(-2)], dim=-1)
+
+
+def _nearest_first(d2: torch.Tensor) -> torch.Tensor:
+    """argsort of the last axis. On the CPU numpy's introsort: 7 ms against torch's 27-33 ms for
+    [40, 256, 45] on one thread, and this runs twice per gradient step (states and next states),
+    so it set the cost of the `ego` encoding (measured in docs/performance.md)."""
+    if d2.device.type == "cpu":
+        return torch.from_numpy(np.argsort(d2.contiguous().numpy(), axis=-1))
+    return d2.argsort(dim=-1)
