@@ -1,6 +1,6 @@
 """Batched runs against the same runs trained one by one, and the projected cost of the study.
 
-    python benchmarks/batch_bench.py [--runs 10] [--episodes 3] [--preset cpu]
+    python benchmarks/batch_bench.py [--runs 10] [--episodes 3] [--preset cpu] [--paper-learner]
 
 Trains R independent PF-MADDPG runs of paper-45 (the real training loop, `pfdrl_cli.training`,
 logging `--record summary`) twice in one process: as one batched learner (R x N stacked agents,
@@ -8,6 +8,8 @@ R environments in one simulator batch) and one by one. Prints episodes/s of both
 (target: batched >= 3x), then projects `pfdrl compare --users 30,45 --seeds 10` (3 algorithms
 x 10 seeds x 2 user counts at the default budget) on this machine with --jobs 2 from the
 measured per-episode cost, and reports the peak RSS against the replay buffers' bytes.
+`--paper-learner` trains the paper's learner (eq 7's reward, raw o_n: shaping none, obs_encoding
+raw) instead of the defaults (ego inputs, hover shaping), to price the two.
 """
 
 from __future__ import annotations
@@ -52,15 +54,18 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--paper-learner", action="store_true", help="shaping none, obs_encoding raw")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu", help="cpu | cuda (the learner's device)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     sc = load_scenario("paper-45")
     # warm-up shortened so that every measured episode runs the full update cadence
-    cfg = LearnerConfig.from_preset(args.preset, warmup_steps=256, batch_size=256, device=args.device)
+    paper = {"shaping": "none", "obs_encoding": "raw"} if args.paper_learner else {}
+    cfg = LearnerConfig.from_preset(args.preset, warmup_steps=256, batch_size=256, device=args.device, **paper)
     seeds = list(range(args.runs))
-    print(f"paper-45, preset {args.preset}, {args.runs} runs x {args.episodes} episodes, "
+    print(f"paper-45, preset {args.preset}, learner {'paper (shaping none, raw)' if paper else 'default'}, "
+          f"{args.runs} runs x {args.episodes} episodes, "
           f"{args.threads} torch threads, device {args.device}, load average {os.getloadavg()[0]:.2f}")
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -78,7 +83,7 @@ def main() -> None:
           f"(M=45 cost for all; 30 users is cheaper)")
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     S = sc.state_dim
-    buf_mb = args.runs * cfg.buffer_size * (2 * S + sc.num_uavs * 3 + 1) * 4 / 2**20
+    buf_mb = args.runs * cfg.buffer_size * (2 * S + sc.num_uavs * 3 + 2) * 4 / 2**20  # ReplayBuffer.FIELDS
     print(f"peak RSS {rss_mb:.0f} MB; replay buffers of the batched learner {buf_mb:.0f} MB; "
           f"RSS - buffers = {rss_mb - buf_mb:.0f} MB (target <= 500 MB)")
 
