@@ -356,6 +356,7 @@ def _resume(learner: Any, runs: list[_Run]) -> int:
             meta = _safetensors_metadata(data)
         except (SafetensorError, ValueError) as e:
             raise DataError(f"{path}: not a valid safetensors resume file ({e})") from None
+        _check_resume_config(learner, sd, path)
         sds.append(sd)
         r.episodes_done = int(meta["episodes_done"])
         r.last_checkpoint = meta["checkpoint"]
@@ -365,20 +366,49 @@ def _resume(learner: Any, runs: list[_Run]) -> int:
         learner.load_state_dict(sds[0])
         return steps.pop()
     where = ", ".join(str(r.run_dir) for r in runs)
-    if len(steps) > 1 or len({r.episodes_done for r in runs}) > 1 or set().union(*sds) != set(sds[0]):
+    if (len(steps) > 1 or len({r.episodes_done for r in runs}) > 1
+            or any(set(sd) != set(sds[0]) for sd in sds[1:])):
         raise UsageError(f"runs {where} were not checkpointed together; resume them one by one")
-    per_run = _PER_RUN_PREFIXES + tuple(f"buffer.{k}" for k in learner.buffer.FIELDS)
+    buffer_keys = {f"buffer.{k}" for k in learner.buffer.FIELDS}
     merged = {}
     for k, v in sds[0].items():
-        if k.startswith(per_run):
+        if k in buffer_keys:
+            continue  # copied run by run into the learner's buffers below, not stacked first
+        if k.startswith(_PER_RUN_PREFIXES):
             merged[k] = torch.cat([sd[k] for sd in sds])
         elif all(torch.equal(sd[k], v) for sd in sds[1:]):
             merged[k] = v
         else:
             raise UsageError(f"runs {where} were not checkpointed together ({k} differs); "
                              "resume them one by one")
+    merged.pop("buffer.size", None)  # load the nets, Adam and counters; then the buffers, run by run
+    merged.pop("buffer.ptr", None)
     learner.load_state_dict(merged)
+    learner.buffer.load_runs(sds)
     return steps.pop()
+
+
+def _check_resume_config(learner: Any, sd: dict[str, Any], path: Path) -> None:
+    """Refuse to resume a run with a learner configured unlike the one that trained it.
+
+    `train --resume` rebuilds the config from the log, so this guards `compare` re-runs, whose
+    config comes from today's defaults plus --learner: a run started under other defaults would
+    otherwise go on as a different learner on the same weights.
+    """
+    from pfdrl_cli.learn.maddpg import checkpoint_config
+
+    stored = checkpoint_config(sd)
+    raw = json.loads(bytes(sd["meta.config"].numpy().tobytes()).decode())["config"]
+    if raw.get("obs_encoding") == "ego" and "shaping" not in raw:
+        raise UsageError(f"{path}: trained with the ego encoding before its critics' joint action became "
+                         "own-first (pfdrl before session 5); it cannot be resumed by this version")
+    current = learner.config.to_dict()
+    diff = [k for k in current if k != "device" and stored.get(k) != current[k]]
+    if diff:
+        detail = ", ".join(f"{k} {stored.get(k)!r} there, {current[k]!r} here" for k in diff)
+        raise UsageError(f"{path}: trained with another learner configuration ({detail}); resume it with "
+                         f"the options it was trained with (e.g. --learner {diff[0]}={stored.get(diff[0])}), "
+                         "or start it again in a new directory")
 
 
 def resume_point(run_dir: Path) -> tuple[int, int] | None:

@@ -106,6 +106,15 @@ def test_report_shows_the_learned_alpha_of_apf_maddpg_over_training(tmp_path: Pa
     assert "Learned alpha_n of apf-maddpg" in md and "| 0.72 [0.50, 0.90] |" in md
 
 
+def test_learned_alpha_sample_points_cover_short_and_uneven_budgets():
+    from pfdrl_cli.analysis.report import _alpha_blocks
+
+    for T in (1, 5, 25, 200):
+        ab = _alpha_blocks([np.linspace(0.5, 1.0, T)[:, None] * np.ones((1, 4))])
+        assert ab["episode"][0] == 0 and ab["episode"][-1] == T - 1 and min(ab["episode"]) >= 0
+        assert len(ab["episode"]) == len(set(ab["episode"])) and ab["mean"][-1] == pytest.approx(1.0 if T > 1 else 0.5)
+
+
 def test_report_from_result_files_gives_known_gains(tmp_path: Path, capsys):
     for s in range(4):
         _synthetic(tmp_path, "maddpg", s, 100.0, 150)

@@ -249,14 +249,15 @@ def test_buffer_holds_the_actor_action_and_the_log_the_shielded_one(tmp_path: Pa
     assert 0.3 < same.mean() < 1.0  # equal wherever the shield let the action through
 
 
-def _batch_spec(dirs: list[Path], seeds: tuple[int, ...], episodes: int, resume: bool = False):
+def _batch_spec(dirs: list[Path], seeds: tuple[int, ...], episodes: int, resume: bool = False, **learner: object):
     from pfdrl_cli.learn import LearnerConfig
     from pfdrl_cli.sim import load_scenario
     from pfdrl_cli.training import TrainSpec
 
     for d in dirs:
         d.mkdir(parents=True, exist_ok=True)
-    return TrainSpec(scenario=load_scenario("smoke"), learner=LearnerConfig.from_preset("smoke", algo="pf-maddpg"),
+    cfg = LearnerConfig.from_preset("smoke", algo="pf-maddpg", **learner)
+    return TrainSpec(scenario=load_scenario("smoke"), learner=cfg,
                      episodes=episodes, seeds=seeds, run_dirs=tuple(dirs), record="summary", checkpoint_every=0,
                      preset="smoke", resume=resume)
 
@@ -311,3 +312,39 @@ def test_hover_shaping_adds_gamma_phi_next_minus_phi_to_the_stored_rewards_only(
     np.testing.assert_allclose(b["buffer.reward"][0], expect, rtol=0, atol=2e-4)
     assert np.abs(b["buffer.reward"] - a["buffer.reward"]).max() > 1e-2  # the shaping is not ~0 here
     assert np.array_equal(_returns(tmp_path / "none"), _returns(tmp_path / "hover"))  # the log: eq 7
+
+
+def test_resume_refuses_a_learner_configured_unlike_the_one_that_trained_the_run(tmp_path: Path):
+    """A compare re-run builds its config from today's defaults: a run started under others must
+    not go on as a different learner on the same weights."""
+    import json as _json
+
+    import torch
+    from safetensors.torch import load_file, save_file
+
+    from pfdrl_cli.errors import UsageError
+    from pfdrl_cli.training import train
+
+    d = [tmp_path / "a"]
+    list(train(_batch_spec(d, (0,), 2, shaping="none", obs_encoding="raw")))
+    with pytest.raises(UsageError, match="shaping 'none' there, 'hover' here"):
+        list(train(_batch_spec(d, (0,), 4, resume=True)))
+    list(train(_batch_spec(d, (0,), 4, resume=True, shaping="none", obs_encoding="raw")))  # the same: resumes
+    # an ego run from before the own-first critic action (its config has no shaping field)
+    e = [tmp_path / "e"]
+    list(train(_batch_spec(e, (0,), 2)))
+    sd = load_file(str(e[0] / "resume.safetensors"))
+    meta = _json.loads(bytes(sd["meta.config"].numpy().tobytes()).decode())
+    del meta["config"]["shaping"]
+    sd["meta.config"] = torch.frombuffer(bytearray(_json.dumps(meta).encode()), dtype=torch.uint8).clone()
+    save_file(sd, str(e[0] / "resume.safetensors"), metadata={"episodes_done": "2", "env_steps": "40",
+                                                              "checkpoint": "ep2", "episodes_spawned": "2",
+                                                              "noise_rng": _rng_state_json()})
+    with pytest.raises(UsageError, match="before its critics' joint action became own-first"):
+        list(train(_batch_spec(e, (0,), 4, resume=True, shaping="none")))
+
+
+def _rng_state_json() -> str:
+    import json as _json
+
+    return _json.dumps(np.random.default_rng(0).bit_generator.state)

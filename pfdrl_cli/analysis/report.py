@@ -83,7 +83,7 @@ def _group_stats(runs: list[RunResult], convergence: str, target: float | None) 
 def _alpha_blocks(traces: list[np.ndarray]) -> dict[str, list[float]]:
     """The learned alpha (mean over agents and seeds, and its min / max over them) at 10 points."""
     T = min(len(t) for t in traces)
-    at = sorted({0, *range(T // 10 - 1, T, max(T // 10, 1))})
+    at = sorted({0, T - 1, *range(max(T // 10 - 1, 0), T, max(T // 10, 1))})
     stack = np.stack([t[:T] for t in traces])  # [seeds, T, N]
     return {"episode": at, "mean": stack[:, at].mean((0, 2)).tolist(), "min": stack[:, at].min((0, 2)).tolist(),
             "max": stack[:, at].max((0, 2)).tolist()}

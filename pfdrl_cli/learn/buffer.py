@@ -140,6 +140,25 @@ class ReplayBuffer:
         d[prefix + "size"] = torch.tensor(self.size, dtype=torch.int64)
         return d
 
+    def load_runs(self, ds: list[dict[str, torch.Tensor]], prefix: str = "buffer.") -> None:
+        """Run i's rows from ds[i], each saved by a one-run buffer at the same ring position.
+
+        Copies field by field and drops each source as it goes, so resuming R runs holds the
+        files and these buffers, not a stacked copy of them as well.
+        """
+        size = int(ds[0][prefix + "size"])
+        for k, v in self.data.items():
+            v.zero_()
+            for i, d in enumerate(ds):
+                src = d.pop(prefix + k, None)
+                if src is None and k == "steps":  # resume files from before n-step: all 1-step
+                    v[i, :size] = 1.0
+                    continue
+                if src is None:
+                    raise KeyError(prefix + k)
+                v[i, :size] = src[0].to(self.device)
+        self.ptr, self.size = int(ds[0][prefix + "ptr"]), size
+
     def load_state_dict(self, d: dict[str, torch.Tensor], prefix: str = "buffer.") -> None:
         size = int(d[prefix + "size"])
         for k, v in self.data.items():

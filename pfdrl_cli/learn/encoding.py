@@ -41,5 +41,5 @@ def _nearest_first(d2: torch.Tensor) -> torch.Tensor:
     [40, 256, 45] on one thread, and this runs twice per gradient step (states and next states),
     so it set the cost of the `ego` encoding (measured in docs/performance.md)."""
     if d2.device.type == "cpu":
-        return torch.from_numpy(np.argsort(d2.contiguous().numpy(), axis=-1))
+        return torch.from_numpy(np.argsort(d2.detach().contiguous().numpy(), axis=-1))
     return d2.argsort(dim=-1)
