@@ -324,6 +324,14 @@ def test_ego_encoding_by_hand_and_invariant_to_user_order() -> None:
     shuffled = torch.cat([o[:, : 2 * N], users[:, torch.as_tensor(rng.permutation(M))].reshape(50, -1)], 1)
     assert torch.equal(encode(o, N, "ego"), encode(shuffled, N, "ego"))  # users are a set
     torch.testing.assert_close(encode(o, N, "ego"), hand_ego(o))
+    # exact ties (they occur at paper-45, ~1 row in 6,000) keep user index order, as a stable sort
+    tie = torch.tensor([[0.0, 0.0, 0.5, 0.5, -0.5, 0.5, 0.0, 0.3, 0.3, 0.0, 0.0, -0.3, -0.3, 0.0]])
+    got = encode(tie, N, "ego")[0, 2 * N :].view(M, 2)
+    torch.testing.assert_close(got, tie[0, 2 * N :].view(M, 2))  # all four at distance 0.3: as given
+    from pfdrl_cli.learn.encoding import _nearest_first
+
+    d = torch.as_tensor(rng.integers(0, 4, (64, 45)), dtype=torch.float32)  # many ties
+    assert torch.equal(_nearest_first(d), d.argsort(dim=-1, stable=True))
 
 
 def test_checkpoints_without_an_encoding_field_load_as_raw() -> None:

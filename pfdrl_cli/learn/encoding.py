@@ -22,8 +22,7 @@ def encode(o: torch.Tensor, num_uavs: int, kind: str) -> torch.Tensor:
     """o [..., obs_dim] (layout of physics.observation_index) -> network input [..., obs_dim].
 
     ego: [own xy (2), others - own (2 (N-1), UAV order kept), users - own (2 M, nearest first)].
-    The sort is deterministic; exact ties in distance (measure zero for these positions) are
-    broken by the sort algorithm, not by user index.
+    Ties in distance keep index order (a stable sort), so the encoding is deterministic.
     """
     if kind == "raw":
         return o
@@ -37,9 +36,17 @@ def encode(o: torch.Tensor, num_uavs: int, kind: str) -> torch.Tensor:
 
 
 def _nearest_first(d2: torch.Tensor) -> torch.Tensor:
-    """argsort of the last axis. On the CPU numpy's introsort: 7 ms against torch's 27-33 ms for
-    [40, 256, 45] on one thread, and this runs twice per gradient step (states and next states),
-    so it set the cost of the `ego` encoding (measured in docs/performance.md)."""
-    if d2.device.type == "cpu":
-        return torch.from_numpy(np.argsort(d2.detach().contiguous().numpy(), axis=-1))
-    return d2.argsort(dim=-1)
+    """Stable argsort of the last axis (exact ties keep user index order: they do occur, ~1 row in
+    6,000 at paper-45, as float32 positions repeat distances).
+
+    On the CPU: numpy's quicksort on unique int64 keys (the float32 bits of d2 >= 0, which order
+    like the floats, times M plus the index) gives the stable order at 8-9 ms for [40, 256, 45] on
+    one thread, against 27-33 ms for torch's argsort and 23 ms for numpy's stable sort; this runs
+    twice per gradient step, so it sets the cost of the `ego` encoding (docs/performance.md).
+    """
+    if d2.device.type != "cpu":
+        return d2.argsort(dim=-1, stable=True)
+    d = d2.detach().contiguous().numpy()
+    M = d.shape[-1]
+    key = d.view(np.int32).astype(np.int64) * M + np.arange(M)
+    return torch.from_numpy(np.argsort(key, axis=-1))
