@@ -201,11 +201,9 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
                 flat_action = action.reshape(R * E, N, 2)
                 obs, reward, done, info = env.step(flat_action)
                 next_state = env.state()
-                next_hover = None
-                if hover is not None:  # the shaping potential at s' (learner.observe); the log keeps eq 7
-                    # = env.hover_reward() now (the step's rate is at s'), without a second association
-                    no_violation = np.zeros(reward.shape, dtype=np.int64)
-                    next_hover = ph.reward(info["rate_bps"], info["energy_compute_j"], no_violation, sc)
+                # the shaping potential at s' (learner.observe; the log keeps eq 7): env.hover_reward()
+                # now, from the step's rates (they are at s'), without a second association
+                next_hover = None if hover is None else ph.rate_reward(info["rate_bps"], sc)
                 learner.observe(state.reshape(R, E, -1), actor_action, reward.reshape(R, E, N),
                                 next_state.reshape(R, E, -1), info["terminated"].reshape(R, E),
                                 info["truncated"].reshape(R, E),
@@ -395,10 +393,10 @@ def _check_resume_config(learner: Any, sd: dict[str, Any], path: Path) -> None:
     config comes from today's defaults plus --learner: a run started under other defaults would
     otherwise go on as a different learner on the same weights.
     """
-    from pfdrl_cli.learn.maddpg import checkpoint_config
+    from pfdrl_cli.learn.config import LEGACY_DEFAULTS
 
-    stored = checkpoint_config(sd)
     raw = json.loads(bytes(sd["meta.config"].numpy().tobytes()).decode())["config"]
+    stored = {**LEGACY_DEFAULTS, **raw}  # as maddpg.checkpoint_config reads it
     if raw.get("obs_encoding") == "ego" and "shaping" not in raw:
         raise UsageError(f"{path}: trained with the ego encoding before its critics' joint action became "
                          "own-first (pfdrl before session 5); it cannot be resumed by this version")

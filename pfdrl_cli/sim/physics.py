@@ -141,8 +141,12 @@ def hover_reward(uav_xy: np.ndarray, user_xy: np.ndarray, sc: Scenario) -> np.nd
     The rate and compute-energy part of eq 7: a step's reward is this at the positions after the
     step (UAVs moved, then users) minus the flight energy and penalties of its moves.
     """
-    _, rate, _ = serve(uav_xy, user_xy, sc)
-    return reward(rate, compute_energy_j(rate, sc), np.zeros(rate.shape, dtype=np.int64), sc)
+    return rate_reward(serve(uav_xy, user_xy, sc)[1], sc)
+
+
+def rate_reward(rate_bps: np.ndarray, sc: Scenario) -> np.ndarray:
+    """[E, N] eq 7 for rates R_n with their compute energy and nothing else (no flight, no penalty)."""
+    return reward(rate_bps, compute_energy_j(rate_bps, sc), np.zeros(rate_bps.shape, dtype=np.int64), sc)
 
 
 def flight_energy_j(distance_m: np.ndarray, sc: Scenario) -> np.ndarray:
