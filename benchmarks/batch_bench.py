@@ -24,6 +24,7 @@ from pathlib import Path
 import torch
 
 from pfdrl_cli.learn import LearnerConfig
+from pfdrl_cli.learn.buffer import ReplayBuffer
 from pfdrl_cli.sim import load_scenario
 from pfdrl_cli.training import TrainSpec, train
 
@@ -83,7 +84,8 @@ def main() -> None:
           f"(M=45 cost for all; 30 users is cheaper)")
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     S = sc.state_dim
-    buf_mb = args.runs * cfg.buffer_size * (2 * S + sc.num_uavs * 3 + 2) * 4 / 2**20  # ReplayBuffer.FIELDS
+    per = ReplayBuffer.bytes_per_transition(S, sc.num_uavs, cfg.obs_encoding == "ego")  # floats + ego orders
+    buf_mb = args.runs * cfg.buffer_size * per / 2**20
     print(f"peak RSS {rss_mb:.0f} MB; replay buffers of the batched learner {buf_mb:.0f} MB; "
           f"RSS - buffers = {rss_mb - buf_mb:.0f} MB (target <= 500 MB)")
 

@@ -46,10 +46,11 @@ def main() -> None:
     torch.set_num_threads(1)
     sc = load_scenario(args.scenario)
     env = UavMecEnv(sc, num_envs=1, seed=0)
-    R, S, N, E = args.runs, env.state_dim, sc.num_uavs, 1000
+    R, S, N, E = args.runs, env.state_dim, sc.num_uavs, 100
     cfg = LearnerConfig()
     learner = StackedMaddpg(cfg, env.obs_index, S, seeds=list(range(R)))
-    buffer_mb = sum(v.numel() * v.element_size() for v in learner.buffer.data.values()) / 2**20
+    held = [*learner.buffer.data.values(), *learner.buffer.orders.values()]  # floats + the ego orders
+    buffer_mb = sum(v.numel() * v.element_size() for v in held) / 2**20
     rng = np.random.default_rng(0)
     s = rng.standard_normal((R, E, S)).astype(np.float32)
     a = rng.uniform(-1, 1, (R, E, N, 2)).astype(np.float32)

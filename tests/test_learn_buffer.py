@@ -85,3 +85,53 @@ def test_state_dict_round_trip() -> None:
     assert (other.ptr, other.size) == (buf.ptr, buf.size)
     for k in buf.data:
         assert torch.equal(other.data[k], buf.data[k])
+
+
+def _positions(rng: np.random.Generator, R: int, E: int, N: int, M: int) -> np.ndarray:
+    """Global states [R, E, 2N + 2M] on a coarse grid, so exact distance ties are common."""
+    return (rng.integers(-4, 5, size=(R, E, 2 * N + 2 * M)) / 4.0).astype(np.float32)
+
+
+def _add_states(buf: ReplayBuffer, rng: np.random.Generator, E: int) -> None:
+    R, N, S = buf.runs, buf.num_agents, buf.state_dim
+    M = (S - 2 * N) // 2
+    buf.add(_positions(rng, R, E, N, M), np.zeros((R, E, N, 2)), np.zeros((R, E, N)), _positions(rng, R, E, N, M),
+            np.zeros((R, E)))
+
+
+def test_stored_user_orders_are_the_ego_sort_of_the_sampled_states() -> None:
+    from pfdrl_cli.learn.encoding import encode, user_order
+    from pfdrl_cli.sim import physics as ph
+
+    rng = np.random.default_rng(3)
+    R, N, M = 2, 3, 7
+    buf = ReplayBuffer(runs=R, capacity=50, state_dim=2 * N + 2 * M, num_agents=N, sort_users=True)
+    for _ in range(4):  # 80 transitions into 50 slots: the ring wraps
+        _add_states(buf, rng, 20)
+    assert buf.orders["order"].dtype == torch.uint8 and buf.orders["order"].shape == (R, 50, N, M)
+    b = buf.sample(buf.sample_indices(run_keys(torch.arange(R)), 0, 64))
+    for state, order in ((b.state, b.order), (b.next_state, b.next_order)):
+        assert order.dtype == torch.int64 and order.shape == (R, 64, N, M)
+        assert torch.equal(order, user_order(state, N))
+        o = state[:, :, torch.as_tensor(ph.observation_index(N, M))]  # [R, B, N, obs_dim]
+        assert torch.equal(encode(o, N, "ego", order), encode(o, N, "ego"))  # ties included
+        d2 = (o[..., 2 * N :].unflatten(-1, (M, 2)) - o[..., None, :2]).pow(2).sum(-1)
+        assert torch.equal(order, d2.argsort(dim=-1, stable=True))
+    assert (b.order != torch.arange(M)).any()  # not the identity: the sort did something
+
+
+def test_user_orders_are_recomputed_on_load_and_wide_worlds_use_int16() -> None:
+    rng = np.random.default_rng(4)
+    R, N, M = 2, 2, 300
+    buf = ReplayBuffer(runs=R, capacity=40, state_dim=2 * N + 2 * M, num_agents=N, sort_users=True)
+    _add_states(buf, rng, 25)
+    assert buf.orders["order"].dtype == torch.int16 and int(buf.orders["order"].max()) == M - 1
+    sd = {k: v.clone() for k, v in buf.state_dict().items()}
+    assert not any("order" in k for k in sd)  # derived, not checkpointed
+    again = ReplayBuffer(runs=R, capacity=40, state_dim=2 * N + 2 * M, num_agents=N, sort_users=True)
+    again.load_state_dict(sd)
+    one = [{k: (v[r : r + 1] if v.ndim else v) for k, v in sd.items()} for r in range(R)]
+    runs = ReplayBuffer(runs=R, capacity=40, state_dim=2 * N + 2 * M, num_agents=N, sort_users=True)
+    runs.load_runs(one)
+    for k in ("order", "next_order"):
+        assert torch.equal(again.orders[k], buf.orders[k]) and torch.equal(runs.orders[k], buf.orders[k])

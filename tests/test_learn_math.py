@@ -101,7 +101,8 @@ def hand_losses(sd: dict[str, torch.Tensor], batch: Batch, gamma: float, r: int 
 def sample(learner: StackedMaddpg, seed: int = 3) -> tuple[Batch, dict[str, torch.Tensor]]:
     idx = torch.as_tensor(np.random.default_rng(seed).integers(0, len(learner.buffer), (learner.R, 64)))
     batch = learner.buffer.sample(idx)
-    batch = Batch(**{f.name: getattr(batch, f.name).clone() for f in dataclasses.fields(batch)})
+    batch = Batch(**{f.name: None if getattr(batch, f.name) is None else getattr(batch, f.name).clone()
+                     for f in dataclasses.fields(batch)})
     return batch, learner._prepare(batch)
 
 
@@ -421,3 +422,33 @@ def test_correlated_noise_is_ar1_with_the_same_std_and_white_when_rho_is_zero() 
     corr.begin_episode()
     fresh = corr.act(obs, 0.05, np.random.default_rng(0)) - mean
     assert abs(np.corrcoef(fresh.ravel(), n[-1].ravel())[0, 1]) < 0.05  # restarted
+
+
+def test_ego_gradient_steps_with_stored_orders_equal_sorting_at_sample_time() -> None:
+    """The buffer's store-time sort is only a saving: dropping the stored orders (the encoding
+    sorts each sampled state again) gives the same parameters bit for bit."""
+    from pfdrl_cli.sim import physics as ph
+
+    N, M, R = 3, 6, 2
+    S = 2 * N + 2 * M
+    rng = np.random.default_rng(5)
+
+    def learner() -> StackedMaddpg:
+        cfg = LearnerConfig(batch_size=32, buffer_size=200, warmup_steps=0, update_every=1, updates_per_step=2)
+        lr = StackedMaddpg(cfg, ph.observation_index(N, M), S, seeds=[7, 8])
+        lr.buffer.add(states, rng_actions, rewards, next_states, np.zeros((R, 150)))
+        return lr
+
+    states = (rng.integers(-4, 5, (R, 150, S)) / 4.0).astype(np.float32)  # coarse: many ties
+    next_states = (rng.integers(-4, 5, (R, 150, S)) / 4.0).astype(np.float32)
+    rng_actions = rng.uniform(-1, 1, (R, 150, N, 2)).astype(np.float32)
+    rewards = rng.normal(size=(R, 150, N)).astype(np.float32)
+    stored, sorting = learner(), learner()
+    assert stored.buffer.orders
+    sorting.buffer.orders = {}  # Batch.order is None: the encoding sorts
+    for step in range(1, 4):
+        stored.maybe_update(step)
+        sorting.maybe_update(step)
+    assert stored.counters["updates"] == 6
+    for a, b in ((stored.theta.flat, sorting.theta.flat), (stored.mu.flat, sorting.mu.flat)):
+        assert torch.equal(a, b)

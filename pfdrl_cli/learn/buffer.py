@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from pfdrl_cli.learn.encoding import user_order
+
 _M64 = (1 << 64) - 1
 
 
@@ -63,13 +65,21 @@ class Batch:
     next_state: torch.Tensor  # [R, B, S]
     terminated: torch.Tensor  # [R, B] float32 in {0, 1}
     steps: torch.Tensor  # [R, B] float32: k of the k-step return in `reward` (1 for 1-step)
+    order: torch.Tensor | None = None  # [R, B, N, M] int64: user_order(state), with sort_users
+    next_order: torch.Tensor | None = None  # [R, B, N, M] int64: user_order(next_state)
 
 
 class ReplayBuffer:
-    FIELDS = ("state", "action", "reward", "next_state", "terminated", "steps")
+    """The rings above; with `sort_users` also each stored state's and next state's `user_order`
+    ([R, C, N, M], uint8 for M <= 256 else int16): the ego encoding's distance sort, done once
+    per transition when it is stored instead of twice per gradient step. The orders are a
+    function of the states, so checkpoints leave them out and loading recomputes them."""
+
+    FIELDS = ("state", "action", "reward", "next_state", "terminated", "steps")  # what checkpoints hold
+    ORDERS = (("order", "state"), ("next_order", "next_state"))  # (derived field, the state it sorts)
 
     def __init__(self, runs: int, capacity: int, state_dim: int, num_agents: int,
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu", sort_users: bool = False) -> None:
         R, C, S, N = runs, capacity, state_dim, num_agents
         self.runs, self.capacity, self.state_dim, self.num_agents = R, C, S, N
         self.device = torch.device(device)
@@ -77,12 +87,24 @@ class ReplayBuffer:
                        "steps": ()}
         self.data = {k: torch.zeros((R, C) + shp, dtype=torch.float32, device=self.device)
                      for k, shp in self.shapes.items()}
+        M = (S - 2 * N) // 2
+        small = torch.uint8 if M <= 256 else torch.int16
+        self.orders = {k: torch.zeros((R, C, N, M), dtype=small, device=self.device)
+                       for k, _ in self.ORDERS} if sort_users else {}
         self.ptr = 0  # next write position
         self.size = 0  # filled positions
         self._out: dict[str, torch.Tensor] = {}
 
     def __len__(self) -> int:
         return self.size
+
+    @staticmethod
+    def bytes_per_transition(state_dim: int, num_agents: int, sort_users: bool) -> int:
+        """Memory one transition of one run takes: the float32 fields and, with `sort_users`, the orders."""
+        S, N = state_dim, num_agents
+        M = (S - 2 * N) // 2
+        floats = 4 * (2 * S + 3 * N + 2)  # state, next_state, action (N, 2), reward (N), terminated, steps
+        return floats + (2 * N * M * (1 if M <= 256 else 2) if sort_users else 0)
 
     def add(self, state: np.ndarray | torch.Tensor, action: np.ndarray | torch.Tensor,
             reward: np.ndarray | torch.Tensor, next_state: np.ndarray | torch.Tensor,
@@ -103,6 +125,8 @@ class ReplayBuffer:
                 raise ValueError(f"{k} must have shape {list(want)}, got {list(np.shape(v))}")
             t = v if isinstance(v, torch.Tensor) else torch.from_numpy(np.array(v, dtype=np.float32))
             self.data[k].index_copy_(1, pos, t.to(device=self.device, dtype=torch.float32))
+        for k, src in self.ORDERS if self.orders else ():
+            self.orders[k].index_copy_(1, pos, self._user_order(self.data[src].index_select(1, pos)))
         self.ptr = (self.ptr + E) % self.capacity
         self.size = min(self.size + E, self.capacity)
 
@@ -126,7 +150,21 @@ class ReplayBuffer:
                 o = self._out[k] = torch.empty((R * B,) + shp, dtype=torch.float32, device=self.device)
             torch.index_select(buf.view((R * self.capacity,) + shp), 0, flat, out=o)
             out[k] = o.view((R, B) + shp)
+        for k, buf in self.orders.items():
+            out[k] = buf.view((R * self.capacity,) + buf.shape[2:]).index_select(0, flat).view(
+                (R, B) + buf.shape[2:]).long()
         return Batch(**out)
+
+    def _user_order(self, state: torch.Tensor) -> torch.Tensor:
+        small = next(iter(self.orders.values())).dtype
+        return user_order(state, self.num_agents).to(small)
+
+    def _recompute_orders(self, chunk: int = 4096) -> None:
+        """The derived orders of the filled rows, from the stored states (after a load)."""
+        for k, src in self.ORDERS if self.orders else ():
+            for i in range(0, self.size, chunk):
+                j = min(i + chunk, self.size)
+                self.orders[k][:, i:j] = self._user_order(self.data[src][:, i:j])
 
     def state_dict(self, prefix: str = "buffer.") -> dict[str, torch.Tensor]:
         """The filled part of every field [R, size, ...] and the ring position.
@@ -158,6 +196,7 @@ class ReplayBuffer:
                     raise KeyError(prefix + k)
                 v[i, :size] = src[0].to(self.device)
         self.ptr, self.size = int(ds[0][prefix + "ptr"]), size
+        self._recompute_orders()
 
     def load_state_dict(self, d: dict[str, torch.Tensor], prefix: str = "buffer.") -> None:
         size = int(d[prefix + "size"])
@@ -168,3 +207,4 @@ class ReplayBuffer:
                 continue
             v[:, :size] = d[prefix + k].to(self.device)
         self.ptr, self.size = int(d[prefix + "ptr"]), size
+        self._recompute_orders()

@@ -18,11 +18,13 @@ import torch
 ENCODINGS = ("raw", "ego")  # mirrored in LearnerConfig (which imports no torch)
 
 
-def encode(o: torch.Tensor, num_uavs: int, kind: str) -> torch.Tensor:
+def encode(o: torch.Tensor, num_uavs: int, kind: str, order: torch.Tensor | None = None) -> torch.Tensor:
     """o [..., obs_dim] (layout of physics.observation_index) -> network input [..., obs_dim].
 
     ego: [own xy (2), others - own (2 (N-1), UAV order kept), users - own (2 M, nearest first)].
     Ties in distance keep index order (a stable sort), so the encoding is deterministic.
+    `order` [..., M] (int64), when given, is that sort's result computed beforehand
+    (`user_order` of the state o came from, as the replay buffer stores it); it is not checked.
     """
     if kind == "raw":
         return o
@@ -30,9 +32,21 @@ def encode(o: torch.Tensor, num_uavs: int, kind: str) -> torch.Tensor:
     own = o[..., :2]
     others = o[..., 2:n2].unflatten(-1, (num_uavs - 1, 2)) - own.unsqueeze(-2)
     users = o[..., n2:].unflatten(-1, (-1, 2)) - own.unsqueeze(-2)  # [..., M, 2]
-    order = _nearest_first(users.pow(2).sum(-1))  # [..., M]
+    if order is None:
+        order = _nearest_first(users.pow(2).sum(-1))  # [..., M]
     users = users.gather(-2, order.unsqueeze(-1).expand(users.shape))
     return torch.cat([own, others.flatten(-2), users.flatten(-2)], dim=-1)
+
+
+def user_order(state: torch.Tensor, num_uavs: int) -> torch.Tensor:
+    """Global states [..., S] -> [..., N, M] int64: UAV n's users nearest first, the order
+    `encode` sorts o_n's users into (the same float32 differences and squares, so the same
+    order bit for bit, ties included; o_n holds s's user block unchanged)."""
+    n2 = 2 * num_uavs
+    uav = state[..., :n2].unflatten(-1, (num_uavs, 2))
+    users = state[..., n2:].unflatten(-1, (-1, 2))
+    rel = users.unsqueeze(-3) - uav.unsqueeze(-2)  # [..., N, M, 2]
+    return _nearest_first(rel.pow(2).sum(-1))
 
 
 def _nearest_first(d2: torch.Tensor) -> torch.Tensor:

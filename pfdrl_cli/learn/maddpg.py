@@ -73,7 +73,8 @@ class StackedMaddpg:
             [{"params": [theta], "lr": cfg.lr_actor}, {"params": [mu], "lr": cfg.lr_critic}], fused=True)
         a0 = cfg.alpha_init if cfg.algo == "apf-maddpg" else cfg.alpha
         self.alpha = torch.full((self.R, self.N), a0, dtype=torch.float32, device=dev)
-        self.buffer = ReplayBuffer(self.R, cfg.buffer_size, self.state_dim, self.N, dev)
+        # ego: the buffer sorts each state's users once when it stores it (not at every sampling)
+        self.buffer = ReplayBuffer(self.R, cfg.buffer_size, self.state_dim, self.N, dev, sort_users=self.ego)
         self._window: list[tuple[np.ndarray, ...]] = []  # n-step: the last < n_step slots not yet stored
         self._noise: np.ndarray | None = None  # AR(1) exploration noise state [R, E, N, 2]
         self.keys = run_keys(torch.tensor(self.seeds, dtype=torch.int64)).to(dev)
@@ -221,15 +222,17 @@ class StackedMaddpg:
         """[R, B, N, ...] -> [G, B, ...]."""
         return t.transpose(1, 2).reshape(self.G, t.shape[1], *t.shape[3:])
 
-    def _obs(self, state: Tensor) -> Tensor:
+    def _obs(self, state: Tensor, order: Tensor | None = None) -> Tensor:
         """Actor input encode(o_n), o_n = s[obs_index[n]]: [R, B, S] -> [G, B, obs_dim].
 
         Gathering rows of s^T [R, S, B] copies whole rows; gathering columns of s is ~4x slower.
-        With `raw` the result is a transposed view (fine for bmm).
+        With `raw` the result is a transposed view (fine for bmm). `order` [R, B, N, M] is the
+        buffer's stored `user_order(state)` (ego), sparing the sort.
         """
         R, B = state.shape[:2]
         rows = state.transpose(1, 2).contiguous().index_select(1, self.obs_index.reshape(-1))
-        return encode(rows.view(self.G, self.obs_dim, B).transpose(1, 2), self.N, self.config.obs_encoding)
+        order_g = None if order is None else self._per_agent(order)  # [G, B, M]
+        return encode(rows.view(self.G, self.obs_dim, B).transpose(1, 2), self.N, self.config.obs_encoding, order_g)
 
     def _split(self, mu: nets.Layers | nets.Stack) -> tuple[nets.Layers, Tensor, Tensor]:
         """(layers, w_0[:S], w_0[S:]) of critic parameters given as layers or a Stack."""
@@ -251,7 +254,7 @@ class StackedMaddpg:
         """Per-agent views of a sampled batch and the eq 9 targets y [G, B]."""
         R, N, B, cfg = self.R, self.N, batch.state.shape[1], self.config
         with torch.no_grad():
-            obs_next = self._obs(batch.next_state)
+            obs_next = self._obs(batch.next_state, batch.next_order)
             a_next = torch.tanh(nets.forward(nets.views(self.theta_target, self.actor_layout),
                                              obs_next))  # a'_j = pi'_j(o'_j)
             joint_next = self._joint(a_next.view(R, N, B, 2).transpose(1, 2))
@@ -264,7 +267,7 @@ class StackedMaddpg:
                 y = reward + cfg.gamma * not_done * q_next  # eq 9 (bootstraps through time limits)
             else:  # k-step target: the stored reward is already sum_{i<k} gamma^i r_{t+i}
                 y = reward + torch.pow(cfg.gamma, self._expand(batch.steps)) * not_done * q_next
-        obs = self._obs(batch.state)
+        obs = self._obs(batch.state, batch.order)
         return {"obs": obs, "state": obs if self.ego else self._expand(batch.state),
                 "joint_action": self._joint(batch.action),
                 "own_action": self._per_agent(batch.action), "y": y}
