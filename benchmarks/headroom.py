@@ -7,10 +7,11 @@
    by eq 7's team reward summed over the next `--horizon` slots; the first slot of the best
    plan is flown (through the map shield). It knows what no policy can (the users' future
    moves) and plans with a coarse menu, so it is a reference level, not an upper bound.
-2. A **placement bound**: at sampled slots of `nearest`'s own trajectory, the UAV positions that
-   maximise that slot's eq 7 team reward with flight free (coordinate ascent on a 5 m grid,
-   constraint 6b kept). No trajectory can earn more in that slot than its positions allow, so
-   200 times its mean is an upper bound on an episode's rate part.
+2. A **placement search**: at sampled slots of `nearest`'s own trajectory, UAV positions for that
+   slot's users that raise eq 7's team reward with flight free (three rounds of coordinate
+   ascent on a 5 m grid, constraint 6b kept). It shows how much better the positions could be
+   with travel free; the best placement is at least this good (the search is local), so it is
+   neither a bound nor a plan, only the size of the prize that travel has to pay for.
 
 `python benchmarks/headroom.py [--scenario paper-45] [--worlds 4] [--horizon 20]`
 (about 8 minutes per 4 worlds at horizon 20 on one core; docs/learners.md has the results).
@@ -91,13 +92,13 @@ def planner_returns(sc: Scenario, worlds: int, horizon: int, rounds: int = 2) ->
 
 
 def nearest_returns(sc: Scenario, worlds: int, every: int = 25) -> tuple[np.ndarray, list[float], list[float]]:
-    """`nearest`'s returns and, every `every` slots, its slot reward and the placement bound's."""
+    """`nearest`'s returns and, every `every` slots, its slot reward and the placement search's."""
     env = UavMecEnv(sc, worlds, seed=EVAL_SEED)
     obs = env.reset(env_seeds=episode_seeds(EVAL_SEED, 0, worlds))
     grid_1d = np.linspace(0.0, sc.area_m, int(sc.area_m / 5.0) + 1)
     grid = np.stack(np.meshgrid(grid_1d, grid_1d), axis=-1).reshape(-1, 2)
     G, N = len(grid), sc.num_uavs
-    total, at, bound = np.zeros(worlds), [], []
+    total, at, placed = np.zeros(worlds), [], []
     policy = shield_actions_policy(sc)
     for t in range(sc.episode_slots):
         obs, reward, _, info = env.step(policy(obs, np.array(env.uav_xy)))
@@ -115,8 +116,8 @@ def nearest_returns(sc: Scenario, worlds: int, every: int = 25) -> tuple[np.ndar
                 r = ph.rate_reward(ph.serve(p, np.repeat(users, G, axis=0), sc)[1], sc).mean(axis=1)
                 r = np.where(ph.too_close(p, sc.psi_m).any(axis=1), -np.inf, r).reshape(worlds, G)
                 pos[:, n] = grid[r.argmax(axis=1)]
-        bound.append(float(ph.rate_reward(ph.serve(pos, users, sc)[1], sc).mean()))
-    return total, at, bound
+        placed.append(float(ph.rate_reward(ph.serve(pos, users, sc)[1], sc).mean()))
+    return total, at, placed
 
 
 def shield_actions_policy(sc: Scenario):
@@ -132,12 +133,12 @@ def main() -> None:
     args = ap.parse_args()
     sc = load_scenario(args.scenario)
     t0 = time.perf_counter()
-    near, at, bound = nearest_returns(sc, args.worlds)
+    near, at, placed = nearest_returns(sc, args.worlds)
     print(f"{args.scenario}, the first {args.worlds} worlds of `pfdrl evaluate --seed {EVAL_SEED}`")
     print(f"nearest                         : mean return {near.mean():7.2f}  per world {np.round(near, 1).tolist()}")
     T = sc.episode_slots
-    print(f"placement bound, sampled slots  : slot reward {np.mean(bound):.4f} against nearest's {np.mean(at):.4f} "
-          f"(x {T}: {T * np.mean(bound):.1f} against {T * np.mean(at):.1f})")
+    print(f"placement search, sampled slots : slot reward {np.mean(placed):.4f} against nearest's {np.mean(at):.4f} "
+          f"(x {T}: {T * np.mean(placed):.1f} against {T * np.mean(at):.1f})")
     plan = planner_returns(sc, args.worlds, args.horizon)
     print(f"planner (horizon {args.horizon:3d})           : mean return {plan.mean():7.2f}  per world "
           f"{np.round(plan, 1).tolist()}  ({plan.mean() - near.mean():+.2f} over nearest)")
