@@ -57,6 +57,11 @@ def run_keys(seeds: torch.Tensor) -> torch.Tensor:
     return splitmix64(splitmix64(seeds.to(torch.int64)) ^ 0x5EED)
 
 
+def _order_dtype(num_users: int) -> torch.dtype:
+    """The smallest integer type that holds user indices 0 .. M-1."""
+    return torch.uint8 if num_users <= 256 else torch.int16 if num_users <= 2**15 else torch.int32
+
+
 @dataclass
 class Batch:
     state: torch.Tensor  # [R, B, S]
@@ -71,7 +76,7 @@ class Batch:
 
 class ReplayBuffer:
     """The rings above; with `sort_users` also each stored state's and next state's `user_order`
-    ([R, C, N, M], uint8 for M <= 256 else int16): the ego encoding's distance sort, done once
+    ([R, C, N, M], uint8 for M <= 256, else int16 or int32): the ego encoding's distance sort, done once
     per transition when it is stored instead of twice per gradient step. The orders are a
     function of the states, so checkpoints leave them out and loading recomputes them."""
 
@@ -88,7 +93,7 @@ class ReplayBuffer:
         self.data = {k: torch.zeros((R, C) + shp, dtype=torch.float32, device=self.device)
                      for k, shp in self.shapes.items()}
         M = (S - 2 * N) // 2
-        small = torch.uint8 if M <= 256 else torch.int16
+        small = _order_dtype(M)
         self.orders = {k: torch.zeros((R, C, N, M), dtype=small, device=self.device)
                        for k, _ in self.ORDERS} if sort_users else {}
         self.ptr = 0  # next write position
@@ -104,7 +109,7 @@ class ReplayBuffer:
         S, N = state_dim, num_agents
         M = (S - 2 * N) // 2
         floats = 4 * (2 * S + 3 * N + 2)  # state, next_state, action (N, 2), reward (N), terminated, steps
-        return floats + (2 * N * M * (1 if M <= 256 else 2) if sort_users else 0)
+        return floats + (2 * N * M * _order_dtype(M).itemsize if sort_users else 0)
 
     def add(self, state: np.ndarray | torch.Tensor, action: np.ndarray | torch.Tensor,
             reward: np.ndarray | torch.Tensor, next_state: np.ndarray | torch.Tensor,
