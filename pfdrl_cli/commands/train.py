@@ -8,8 +8,8 @@ paper-45 (294 s measured, ~1 s per 200-slot episode), more on a busy machine. Ac
 map shield by default (--shield off for the raw actor). The default learner adds ego inputs and
 potential-based reward shaping to the paper's (--obs-encoding raw --shaping none is the paper's
 as written): at paper-45 its greedy policy ends near the nearest heuristic (about 190 against
-192; hover 180, no constraint violations); --preset paper (twice the gradient steps, about 1.5x
-the time) ends level with it (192.1 over 3 seeds). docs/learners.md has the measurements.
+192; hover 180, no constraint violations); --preset paper (twice the gradient steps, 491 s
+measured) ends level with it (192.1 over 3 seeds). docs/learners.md has the measurements.
 """
 
 from __future__ import annotations
