@@ -46,6 +46,8 @@ def main() -> None:
     torch.set_num_threads(1)
     sc = load_scenario(args.scenario)
     env = UavMecEnv(sc, num_envs=1, seed=0)
+    # filled 100 transitions per add (training adds E per slot): 1,000 at once made the ego
+    # orders' store-time sort hold ~100 MB of temporaries, which training never does
     R, S, N, E = args.runs, env.state_dim, sc.num_uavs, 100
     cfg = LearnerConfig()
     learner = StackedMaddpg(cfg, env.obs_index, S, seeds=list(range(R)))

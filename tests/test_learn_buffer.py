@@ -125,7 +125,16 @@ def test_user_orders_are_recomputed_on_load_and_wide_worlds_use_int16() -> None:
     R, N, M = 2, 2, 300
     buf = ReplayBuffer(runs=R, capacity=40, state_dim=2 * N + 2 * M, num_agents=N, sort_users=True)
     _add_states(buf, rng, 25)
+    _add_states(buf, rng, 25)  # 50 into 40 slots: the ring wraps
+    assert len(buf) == 40 and buf.ptr == 10
     assert buf.orders["order"].dtype == torch.int16 and int(buf.orders["order"].max()) == M - 1
+    for m, dtype in ((256, torch.uint8), (257, torch.int16)):  # uint8 holds indices up to 255
+        assert ReplayBuffer(1, 1, 2 * N + 2 * m, N, sort_users=True).orders["order"].dtype == dtype
+    chunked = ReplayBuffer(runs=R, capacity=40, state_dim=2 * N + 2 * M, num_agents=N, sort_users=True)
+    chunked.data = {k: v.clone() for k, v in buf.data.items()}
+    chunked.size, chunked.ptr = buf.size, buf.ptr
+    chunked._recompute_orders(chunk=7)  # chunk boundaries that do not divide the size
+    assert all(torch.equal(chunked.orders[k], buf.orders[k]) for k in buf.orders)
     sd = {k: v.clone() for k, v in buf.state_dict().items()}
     assert not any("order" in k for k in sd)  # derived, not checkpointed
     again = ReplayBuffer(runs=R, capacity=40, state_dim=2 * N + 2 * M, num_agents=N, sort_users=True)

@@ -452,3 +452,16 @@ def test_ego_gradient_steps_with_stored_orders_equal_sorting_at_sample_time() ->
     assert stored.counters["updates"] == 6
     for a, b in ((stored.theta.flat, sorting.theta.flat), (stored.mu.flat, sorting.mu.flat)):
         assert torch.equal(a, b)
+
+
+def test_ego_refuses_an_observation_layout_the_stored_orders_would_misread() -> None:
+    from pfdrl_cli.sim import physics as ph
+
+    N, M = 3, 4
+    idx = ph.observation_index(N, M)
+    StackedMaddpg(LearnerConfig(), idx, 2 * N + 2 * M)  # the simulator's layout is fine
+    users_reversed = idx.copy()
+    users_reversed[:, 2 * N :] = idx[:, 2 * N :][:, ::-1]
+    with pytest.raises(ValueError, match="observation_index's layout"):
+        StackedMaddpg(LearnerConfig(), users_reversed, 2 * N + 2 * M)
+    StackedMaddpg(LearnerConfig(obs_encoding="raw"), users_reversed, 2 * N + 2 * M)  # raw reads any layout

@@ -164,8 +164,11 @@ class ReplayBuffer:
         small = next(iter(self.orders.values())).dtype
         return user_order(state, self.num_agents).to(small)
 
-    def _recompute_orders(self, chunk: int = 4096) -> None:
-        """The derived orders of the filled rows, from the stored states (after a load)."""
+    def _recompute_orders(self, chunk: int = 1024) -> None:
+        """The derived orders of the filled rows, from the stored states (after a load).
+
+        In chunks of `chunk` positions of all R runs: the sort's temporaries (~60 B per user
+        and agent) stay ~10 MB per run at paper-45, so a resume stays inside its memory budget."""
         for k, src in self.ORDERS if self.orders else ():
             for i in range(0, self.size, chunk):
                 j = min(i + chunk, self.size)

@@ -51,6 +51,12 @@ class StackedMaddpg:
         self.ego = cfg.obs_encoding == "ego"
         if self.ego and self.obs_dim != self.state_dim:
             raise ValueError("obs_encoding 'ego' needs o_n to be a permutation of the global state")
+        own_first = np.stack([np.r_[2 * n, 2 * n + 1] for n in range(self.N)])
+        if self.ego and not (np.array_equal(obs_index[:, :2], own_first)
+                             and (obs_index[:, 2 * self.N :] == np.arange(2 * self.N, self.state_dim)).all()):
+            # encode() reads P_n from the first two entries and the replay buffer's stored user
+            # orders (user_order) read the users from the state's own block: o_n must keep both
+            raise ValueError("obs_encoding 'ego' needs physics.observation_index's layout (own xy first, s's users)")
         # ego: critic n's action input is own-first too, in o_n's UAV order ([n] + the others in
         # index order), so row j of every critic's action weights means the same thing for every
         # agent and a parameter average (eqs 14-15) mixes like with like.
