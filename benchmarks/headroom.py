@@ -17,7 +17,8 @@
    neither a bound nor a plan, only the size of the prize that travel has to pay for.
 
 `python benchmarks/headroom.py [--scenario paper-45] [--worlds 4] [--first 0] [--horizon 20]`
-(about 8 minutes per 4 worlds at horizon 20 on one core; docs/learners.md has the results).
+(about 15 minutes per 8 worlds at horizon 20 on one core; `--worlds 8 --first 0` and
+`--worlds 8 --first 8` side by side cover the 16 evaluation worlds; docs/learners.md has them).
 The worlds are episodes first .. first + worlds - 1 of `pfdrl evaluate --seed 1000000`.
 """
 
