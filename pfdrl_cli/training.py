@@ -343,6 +343,7 @@ def _resume(learner: Any, runs: list[_Run]) -> int:
 
     from pfdrl_cli.errors import DataError
 
+    buffer_keys = {f"buffer.{k}" for k in learner.buffer.FIELDS}
     sds, steps = [], set()
     for r in runs:
         path = r.run_dir / RESUME_FILE
@@ -355,6 +356,9 @@ def _resume(learner: Any, runs: list[_Run]) -> int:
         except (SafetensorError, ValueError) as e:
             raise DataError(f"{path}: not a valid safetensors resume file ({e})") from None
         _check_resume_config(learner, sd, path)
+        if len(runs) > 1:  # the buffers are read again below, one file at a time
+            for k in buffer_keys:
+                sd.pop(k, None)
         sds.append(sd)
         r.episodes_done = int(meta["episodes_done"])
         r.last_checkpoint = meta["checkpoint"]
@@ -367,11 +371,8 @@ def _resume(learner: Any, runs: list[_Run]) -> int:
     if (len(steps) > 1 or len({r.episodes_done for r in runs}) > 1
             or any(set(sd) != set(sds[0]) for sd in sds[1:])):
         raise UsageError(f"runs {where} were not checkpointed together; resume them one by one")
-    buffer_keys = {f"buffer.{k}" for k in learner.buffer.FIELDS}
     merged = {}
     for k, v in sds[0].items():
-        if k in buffer_keys:
-            continue  # copied run by run into the learner's buffers below, not stacked first
         if k.startswith(_PER_RUN_PREFIXES):
             merged[k] = torch.cat([sd[k] for sd in sds])
         elif all(torch.equal(sd[k], v) for sd in sds[1:]):
@@ -382,7 +383,8 @@ def _resume(learner: Any, runs: list[_Run]) -> int:
     merged.pop("buffer.size", None)  # load the nets, Adam and counters; then the buffers, run by run
     merged.pop("buffer.ptr", None)
     learner.load_state_dict(merged)
-    learner.buffer.load_runs(sds)
+    # the buffers run by run, each file read again when its turn comes: one file in memory at a time
+    learner.buffer.load_runs(load((r.run_dir / RESUME_FILE).read_bytes()) for r in runs)
     return steps.pop()
 
 

@@ -13,6 +13,7 @@ whether it is trained alone or stacked with others, and its whole state is (keys
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -186,16 +187,19 @@ class ReplayBuffer:
         d[prefix + "size"] = torch.tensor(self.size, dtype=torch.int64)
         return d
 
-    def load_runs(self, ds: list[dict[str, torch.Tensor]], prefix: str = "buffer.") -> None:
-        """Run i's rows from ds[i], each saved by a one-run buffer at the same ring position.
+    def load_runs(self, ds: Iterable[dict[str, torch.Tensor]], prefix: str = "buffer.") -> None:
+        """Run i's rows from the i-th dict of `ds`, each saved by a one-run buffer at the same ring
+        position (the caller checks that).
 
-        Copies field by field and drops each source as it goes, so resuming R runs holds the
-        files and these buffers, not a stacked copy of them as well.
+        `ds` is iterated once, run by run, and each dict's fields are dropped as they are copied,
+        so a generator that loads each run's file when asked keeps one run's file in memory at a
+        time besides these buffers (a 10-run resume held all ten files at once: +490 MB).
         """
-        size = int(ds[0][prefix + "size"])
-        for k, v in self.data.items():
+        for v in self.data.values():
             v.zero_()
-            for i, d in enumerate(ds):
+        for i, d in enumerate(ds):
+            size, ptr = int(d[prefix + "size"]), int(d[prefix + "ptr"])
+            for k, v in self.data.items():
                 src = d.pop(prefix + k, None)
                 if src is None and k == "steps":  # resume files from before n-step: all 1-step
                     v[i, :size] = 1.0
@@ -203,7 +207,7 @@ class ReplayBuffer:
                 if src is None:
                     raise KeyError(prefix + k)
                 v[i, :size] = src[0].to(self.device)
-        self.ptr, self.size = int(ds[0][prefix + "ptr"]), size
+            self.ptr, self.size = ptr, size
         self._recompute_orders()
 
     def load_state_dict(self, d: dict[str, torch.Tensor], prefix: str = "buffer.") -> None:
