@@ -53,10 +53,9 @@ def main() -> None:
     env = UavMecEnv(sc, num_envs=1, seed=0)
     if args.resume_from is not None:
         learner = StackedMaddpg(LearnerConfig(), env.obs_index, env.state_dim, seeds=list(range(args.runs)))
-        held = [*learner.buffer.data.values(), *learner.buffer.orders.values()]
         t0 = time.perf_counter()
         training._resume(learner, [training._Run(i, i, args.resume_from / f"s{i}") for i in range(args.runs)])
-        mb = sum(v.numel() * v.element_size() for v in held) / 2**20
+        mb = learner.buffer.nbytes / 2**20
         print(f"{peak_mb():.0f} {mb:.0f} {time.perf_counter() - t0:.1f} {len(learner.buffer)}")
         return
     # filled 100 transitions per add (training adds E per slot): 1,000 at once made the ego
@@ -64,8 +63,7 @@ def main() -> None:
     R, S, N, E = args.runs, env.state_dim, sc.num_uavs, 100
     cfg = LearnerConfig()
     learner = StackedMaddpg(cfg, env.obs_index, S, seeds=list(range(R)))
-    held = [*learner.buffer.data.values(), *learner.buffer.orders.values()]  # floats + the ego orders
-    buffer_mb = sum(v.numel() * v.element_size() for v in held) / 2**20
+    buffer_mb = learner.buffer.nbytes / 2**20  # the floats and the ego orders
     rng = np.random.default_rng(0)
     s = rng.standard_normal((R, E, S)).astype(np.float32)
     a = rng.uniform(-1, 1, (R, E, N, 2)).astype(np.float32)

@@ -130,6 +130,12 @@ def test_user_orders_are_recomputed_on_load_and_wide_worlds_use_int16() -> None:
     assert buf.orders["order"].dtype == torch.int16 and int(buf.orders["order"].max()) == M - 1
     for m, dtype in ((256, torch.uint8), (257, torch.int16)):  # uint8 holds indices up to 255
         assert ReplayBuffer(1, 1, 2 * N + 2 * m, N, sort_users=True).orders["order"].dtype == dtype
+    # the benchmarks' memory formula is the allocation: 4 B per float field, 2 B per int16 order
+    S = 2 * N + 2 * M
+    assert ReplayBuffer.bytes_per_transition(S, N, True) == 4 * (2 * S + 3 * N + 2) + 2 * 2 * N * M
+    assert buf.nbytes == R * 40 * ReplayBuffer.bytes_per_transition(S, N, True)
+    plain = ReplayBuffer(R, 40, S, N)
+    assert plain.nbytes == R * 40 * ReplayBuffer.bytes_per_transition(S, N, False)
     chunked = ReplayBuffer(runs=R, capacity=40, state_dim=2 * N + 2 * M, num_agents=N, sort_users=True)
     chunked.data = {k: v.clone() for k, v in buf.data.items()}
     chunked.size, chunked.ptr = buf.size, buf.ptr

@@ -94,8 +94,8 @@ class ReplayBuffer:
         self.data = {k: torch.zeros((R, C) + shp, dtype=torch.float32, device=self.device)
                      for k, shp in self.shapes.items()}
         M = (S - 2 * N) // 2
-        small = _order_dtype(M)
-        self.orders = {k: torch.zeros((R, C, N, M), dtype=small, device=self.device)
+        self.order_dtype = _order_dtype(M)
+        self.orders = {k: torch.zeros((R, C, N, M), dtype=self.order_dtype, device=self.device)
                        for k, _ in self.ORDERS} if sort_users else {}
         self.ptr = 0  # next write position
         self.size = 0  # filled positions
@@ -103,6 +103,11 @@ class ReplayBuffer:
 
     def __len__(self) -> int:
         return self.size
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes the preallocated rings hold: R * C * bytes_per_transition(...)."""
+        return sum(v.numel() * v.element_size() for v in (*self.data.values(), *self.orders.values()))
 
     @staticmethod
     def bytes_per_transition(state_dim: int, num_agents: int, sort_users: bool) -> int:
@@ -162,8 +167,7 @@ class ReplayBuffer:
         return Batch(**out)
 
     def _user_order(self, state: torch.Tensor) -> torch.Tensor:
-        small = next(iter(self.orders.values())).dtype
-        return user_order(state, self.num_agents).to(small)
+        return user_order(state, self.num_agents).to(self.order_dtype)
 
     def _recompute_orders(self, chunk: int = 1024) -> None:
         """The derived orders of the filled rows, from the stored states (after a load).
