@@ -100,7 +100,7 @@ def _add_states(buf: ReplayBuffer, rng: np.random.Generator, E: int) -> None:
 
 
 def test_stored_user_orders_are_the_ego_sort_of_the_sampled_states() -> None:
-    from pfdrl_cli.learn.encoding import encode, user_order
+    from pfdrl_cli.learn.encoding import ego_from_state, encode, user_order
     from pfdrl_cli.sim import physics as ph
 
     rng = np.random.default_rng(3)
@@ -110,11 +110,17 @@ def test_stored_user_orders_are_the_ego_sort_of_the_sampled_states() -> None:
         _add_states(buf, rng, 20)
     assert buf.orders["order"].dtype == torch.uint8 and buf.orders["order"].shape == (R, 50, N, M)
     b = buf.sample(buf.sample_indices(run_keys(torch.arange(R)), 0, 64))
+    uav_order = torch.as_tensor([[n] + [j for j in range(N) if j != n] for n in range(N)])
     for state, order in ((b.state, b.order), (b.next_state, b.next_order)):
-        assert order.dtype == torch.int64 and order.shape == (R, 64, N, M)
+        assert order.dtype == torch.int64 and order.shape == (R, N, 64, M)  # per agent: [R, N, B, M]
+        order = order.transpose(1, 2)  # [R, B, N, M], like o below
         assert torch.equal(order, user_order(state, N))
         o = state[:, :, torch.as_tensor(ph.observation_index(N, M))]  # [R, B, N, obs_dim]
-        assert torch.equal(encode(o, N, "ego", order), encode(o, N, "ego"))  # ties included
+        want = encode(o, N, "ego")
+        assert torch.equal(encode(o, N, "ego", order), want)  # ties included
+        # the learner's path: every agent's encoding straight from s, rows r * N + n
+        assert torch.equal(ego_from_state(state, b.order if state is b.state else b.next_order, uav_order),
+                           want.transpose(1, 2).reshape(R * N, 64, -1))
         d2 = (o[..., 2 * N :].unflatten(-1, (M, 2)) - o[..., None, :2]).pow(2).sum(-1)
         assert torch.equal(order, d2.argsort(dim=-1, stable=True))
     assert (b.order != torch.arange(M)).any()  # not the identity: the sort did something

@@ -71,8 +71,10 @@ class Batch:
     next_state: torch.Tensor  # [R, B, S]
     terminated: torch.Tensor  # [R, B] float32 in {0, 1}
     steps: torch.Tensor  # [R, B] float32: k of the k-step return in `reward` (1 for 1-step)
-    order: torch.Tensor | None = None  # [R, B, N, M] int64: user_order(state), with sort_users
-    next_order: torch.Tensor | None = None  # [R, B, N, M] int64: user_order(next_state)
+    # with sort_users: user_order(state) and user_order(next_state), int64, per agent ([R, N, B, M],
+    # not the buffer's [R, C, N, M]): agent n of run r is row r * N + n of the stacked networks
+    order: torch.Tensor | None = None  # [R, N, B, M]
+    next_order: torch.Tensor | None = None  # [R, N, B, M]
 
 
 class ReplayBuffer:
@@ -161,9 +163,12 @@ class ReplayBuffer:
                 o = self._out[k] = torch.empty((R * B,) + shp, dtype=torch.float32, device=self.device)
             torch.index_select(buf.view((R * self.capacity,) + shp), 0, flat, out=o)
             out[k] = o.view((R, B) + shp)
-        for k, buf in self.orders.items():
-            out[k] = buf.view((R * self.capacity,) + buf.shape[2:]).index_select(0, flat).view(
-                (R, B) + buf.shape[2:]).long()
+        if self.orders:  # rows (r * C + idx[r, b]) * N + n laid out [R, N, B]: per agent, as the nets read them
+            N = self.num_agents
+            agent_rows = (flat.view(R, 1, B) * N + torch.arange(N, device=self.device).view(1, N, 1)).reshape(-1)
+            for k, buf in self.orders.items():
+                M = buf.shape[-1]
+                out[k] = buf.view(R * self.capacity * N, M).index_select(0, agent_rows).view(R, N, B, M).long()
         return Batch(**out)
 
     def _user_order(self, state: torch.Tensor) -> torch.Tensor:

@@ -38,6 +38,33 @@ def encode(o: torch.Tensor, num_uavs: int, kind: str, order: torch.Tensor | None
     return torch.cat([own, others.flatten(-2), users.flatten(-2)], dim=-1)
 
 
+def ego_from_state(state: torch.Tensor, order: torch.Tensor, uav_order: torch.Tensor) -> torch.Tensor:
+    """`encode(o_n, N, "ego", order_n)` of every agent at once, read straight from global states.
+
+    state [R, B, S] (S = 2N + 2M, the layout of physics.global_state), order [R, N, B, M] int64
+    (`user_order(state)` per agent, as the replay buffer samples it), uav_order [N, N] (row n:
+    n, then the others in index order, o_n's UAV block) -> [R * N, B, S], row r * N + n.
+
+    Bit for bit the same numbers as gathering o_n = s[observation_index[n]] and encoding it, at
+    a third of the cost for a [10 runs, 256] batch (docs/performance.md): the users are gathered
+    as complex64 (x, y) pairs (one index per user instead of two), and `users - own` is a complex
+    subtraction, which is exactly the float32 subtraction of each coordinate, with M (not 2)
+    elements in its inner loop; the result is written in place, without a concatenation.
+    """
+    R, B, S = state.shape
+    N = uav_order.shape[0]
+    M = order.shape[-1]
+    out = torch.empty(R, N, B, S // 2, dtype=torch.complex64, device=state.device)  # (x, y) pairs
+    pairs = torch.view_as_complex(state.contiguous().view(R, B, S // 2, 2))  # [R, B, N + M]
+    uav = pairs[..., :N][:, :, uav_order.reshape(-1)].view(R, B, N, N).transpose(1, 2)  # [R, N, B, N]: own first
+    own = uav[..., :1]  # [R, N, B, 1]
+    out[..., :1] = own
+    torch.sub(uav[..., 1:], own, out=out[..., 1:N])
+    sorted_users = pairs[..., N:].unsqueeze(1).expand(R, N, B, M).gather(3, order)  # [R, N, B, M]
+    torch.sub(sorted_users, own, out=out[..., N:])
+    return torch.view_as_real(out).view(R * N, B, S)
+
+
 def user_order(state: torch.Tensor, num_uavs: int) -> torch.Tensor:
     """Global states [..., S] -> [..., N, M] int64: UAV n's users nearest first, the order
     `encode` sorts o_n's users into (the same float32 differences and squares, so the same

@@ -26,7 +26,7 @@ from pfdrl_cli.errors import DataError
 from pfdrl_cli.learn import nets
 from pfdrl_cli.learn.buffer import Batch, ReplayBuffer, run_keys
 from pfdrl_cli.learn.config import LEGACY_DEFAULTS, LearnerConfig
-from pfdrl_cli.learn.encoding import encode
+from pfdrl_cli.learn.encoding import ego_from_state, encode
 
 Tensor = torch.Tensor
 
@@ -232,13 +232,15 @@ class StackedMaddpg:
         """Actor input encode(o_n), o_n = s[obs_index[n]]: [R, B, S] -> [G, B, obs_dim].
 
         Gathering rows of s^T [R, S, B] copies whole rows; gathering columns of s is ~4x slower.
-        With `raw` the result is a transposed view (fine for bmm). `order` [R, B, N, M] is the
-        buffer's stored `user_order(state)` (ego), sparing the sort.
+        With `raw` the result is a transposed view (fine for bmm). `order` [R, N, B, M] is the
+        buffer's stored `user_order(state)` (ego): the sort is spared, and `ego_from_state`
+        encodes straight from s (o_n is never gathered).
         """
+        if order is not None:
+            return ego_from_state(state, order, self.uav_order)
         R, B = state.shape[:2]
         rows = state.transpose(1, 2).contiguous().index_select(1, self.obs_index.reshape(-1))
-        order_g = None if order is None else self._per_agent(order)  # [G, B, M]
-        return encode(rows.view(self.G, self.obs_dim, B).transpose(1, 2), self.N, self.config.obs_encoding, order_g)
+        return encode(rows.view(self.G, self.obs_dim, B).transpose(1, 2), self.N, self.config.obs_encoding)
 
     def _split(self, mu: nets.Layers | nets.Stack) -> tuple[nets.Layers, Tensor, Tensor]:
         """(layers, w_0[:S], w_0[S:]) of critic parameters given as layers or a Stack."""
