@@ -142,9 +142,11 @@ class _Run:
 
 def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> Iterator[EpisodeEvent | DoneEvent]:
     """Train R runs; yields an EpisodeEvent per run per episode batch, then a DoneEvent per run."""
+    from pfdrl_cli.heap import keep_freed_memory
     from pfdrl_cli.learn import StackedMaddpg
     from pfdrl_cli.record import EpisodeBuffer, RunWriter, next_segment_path, write_summary
 
+    keep_freed_memory()  # the gradient steps reuse warm memory instead of faulting it in again
     sc, cfg = spec.scenario, spec.learner
     R, E, N = len(spec.seeds), spec.num_envs, sc.num_uavs
     if spec.episodes % E:
