@@ -250,9 +250,12 @@ class StackedMaddpg:
         return layers, layers[0][0][:, : self.state_dim], layers[0][0][:, self.state_dim :]
 
     def _critic_pre(self, mu: nets.Layers | nets.Stack, state_g: Tensor, joint_action: Tensor) -> Tensor:
-        """First-layer pre-activation of Q_n(s, a_1..a_N): b_0 + s @ w_0[:S] + a @ w_0[S:]."""
+        """First-layer pre-activation of Q_n(s, a_1..a_N): b_0 + s @ w_0[:S] + a @ w_0[S:].
+
+        The action term is added in place (baddbmm's backward keeps its inputs, not its addend):
+        the same sums as out of place, without copying [G, B, H] once more."""
         layers, w0s, w0a = self._split(mu)
-        return torch.baddbmm(torch.baddbmm(layers[0][1], state_g, w0s), joint_action, w0a)
+        return torch.baddbmm(layers[0][1], state_g, w0s).baddbmm_(joint_action, w0a)
 
     def _critic_tail(self, mu: nets.Layers, pre: Tensor) -> Tensor:
         """Q [G, B] from the first-layer pre-activation."""
@@ -297,7 +300,9 @@ class StackedMaddpg:
         else:
             w_rnj = w0a.detach().reshape(R, N, N, 2, -1)  # [r, n, j, 2, H]
             w_own = w_rnj.diagonal(dim1=1, dim2=2).permute(0, 3, 1, 2).reshape(G, 2, -1)  # j == n
-        pre_pi = torch.baddbmm(pre.detach(), pi - x["own_action"], w_own)
+        # in place on pre's memory (relu(pre) above has its own result, and nothing saved pre):
+        # the same sums as a new tensor, one [G, B, H] copy fewer
+        pre_pi = pre.detach().baddbmm_(pi - x["own_action"], w_own)
         frozen = [(w.detach(), b.detach()) for w, b in layers]
         actor_loss = -self._critic_tail(frozen, pre_pi).mean(1)
         if self.config.actor_reg > 0:  # keeps tanh out of saturation, as openai/maddpg's p_reg does
