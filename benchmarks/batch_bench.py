@@ -79,9 +79,11 @@ def main() -> None:
     print(f"ratio     : {alone / batched:.2f}x (target >= 3x)")
     per_ep = batched / eps
     study_eps = 3 * 10 * 2 * 300
-    print(f"projected `pfdrl compare --users 30,45 --seeds 10` (default 300 episodes, 18,000 episodes): "
-          f"{study_eps * per_ep / 60:.1f} min in one process at this batch size "
-          f"(M=45 cost for all; 30 users is cheaper)")
+    jobs = os.cpu_count() or 1  # compare's default --jobs, each worker with 1 torch thread
+    print(f"projected `pfdrl compare --users 30,45 --seeds 10` (default 300 episodes, 18,000 run-episodes, "
+          f"M=45 cost for all; 30 users costs about the same): {study_eps * per_ep / 60:.1f} min in one process "
+          f"at this batch size; {study_eps * per_ep / jobs / 60:.1f} min with --jobs {jobs} (the default here) "
+          f"if the workers did not slow each other (they share the memory bandwidth: time the real command)")
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     S = sc.state_dim
     per = ReplayBuffer.bytes_per_transition(S, sc.num_uavs, cfg.obs_encoding == "ego")  # floats + ego orders
