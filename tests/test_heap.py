@@ -24,12 +24,13 @@ def test_gradient_steps_take_no_page_faults_once_freed_memory_is_kept() -> None:
     states = rng.uniform(-1, 1, (R, 500, S)).astype(np.float32)
     lr.buffer.add(states, rng.uniform(-1, 1, (R, 500, N, 2)), rng.normal(size=(R, 500, N)),
                   np.roll(states, 1, axis=1), np.zeros((R, 500)))
-    for step in range(1, 6):  # warm: the heap grows to what a step needs
+    for step in range(1, 11):  # warm: the heap grows to what a step needs
         lr.maybe_update(step)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for step in range(6, 16):
+    for step in range(11, 21):
         lr.maybe_update(step)
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-    # without the setting these 10 steps fault their activations in again (~7,000 pages per
-    # step measured in a fresh process); with it, what the previous step freed is reused
-    assert faults < 200, faults
+    # without the setting these 10 steps fault their activations in again: 13,385 faults
+    # measured in a fresh process (~1,300 per step). With it what the previous step freed is
+    # reused; the bound leaves room for stray faults of a long test process (384 seen in CI)
+    assert faults < 1_500, faults
