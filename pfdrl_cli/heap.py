@@ -16,23 +16,18 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's malloc.h
 _TRIM_BYTES, _MMAP_BYTES = 1 << 30, 32 << 20  # 32 MiB is the largest mmap threshold glibc accepts on 64 bits
-_done: dict[str, bool] = {}
 
 
+@functools.cache
 def keep_freed_memory() -> bool:
     """Apply the setting once per process; True where glibc took it."""
-    if "ok" not in _done:
-        ok = False
-        try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-            mallopt = libc.mallopt
-        except (OSError, AttributeError):
-            mallopt = None
-        if mallopt is not None:
-            mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-            ok = mallopt(_M_TRIM_THRESHOLD, _TRIM_BYTES) == 1 and mallopt(_M_MMAP_THRESHOLD, _MMAP_BYTES) == 1
-        _done["ok"] = ok
-    return _done["ok"]
+    try:
+        mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return mallopt(_M_TRIM_THRESHOLD, _TRIM_BYTES) == 1 and mallopt(_M_MMAP_THRESHOLD, _MMAP_BYTES) == 1
