@@ -12,7 +12,7 @@ from pfdrl_cli.learn import LearnerConfig, StackedMaddpg
 from pfdrl_cli.sim import physics as ph
 
 
-def test_gradient_steps_take_no_page_faults_once_freed_memory_is_kept() -> None:
+def test_gradient_steps_reuse_freed_memory_instead_of_faulting_it_in_again() -> None:
     if not keep_freed_memory():
         pytest.skip("no glibc mallopt here")
     assert keep_freed_memory()  # idempotent
