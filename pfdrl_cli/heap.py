@@ -3,8 +3,9 @@
 A gradient step of a 10-run learner allocates and frees ~30 activation tensors of 0.1-4 MB.
 glibc's malloc returns blocks above its (dynamic) mmap threshold to the kernel when they are
 freed and trims the top of the heap, so the next step takes the same memory again through page
-faults, each page zeroed by the kernel: ~7,400 faults (29 MB) per gradient step at paper-45,
-R = 10, measured. `keep_freed_memory()` raises the trim threshold to 1 GiB and fixes the mmap
+faults, each page zeroed by the kernel: 7,437 faults (29 MB) per gradient step at paper-45,
+R = 10, in one measurement (fresh processes range from 64 to 4,100 per step: glibc's dynamic
+thresholds settle in some runs and not in others). `keep_freed_memory()` raises the trim threshold to 1 GiB and fixes the mmap
 threshold at glibc's maximum (32 MiB), so freed activations stay in the heap and the next step
 reuses them warm: no faults per step, and the step went from 45.5 to 36.6 ms on one thread
 (docs/performance.md). Peak memory does not grow: what is kept is what the previous step
