@@ -5,12 +5,13 @@ glibc's malloc returns blocks above its (dynamic) mmap threshold to the kernel w
 freed and trims the top of the heap, so the next step takes the same memory again through page
 faults, each page zeroed by the kernel: 7,437 faults (29 MB) per gradient step at paper-45,
 R = 10, in one measurement (fresh processes range from 64 to 4,100 per step: glibc's dynamic
-thresholds settle in some runs and not in others). `keep_freed_memory()` raises the trim threshold to 1 GiB and fixes the mmap
-threshold at glibc's maximum (32 MiB), so freed activations stay in the heap and the next step
-reuses them warm: no faults per step, and the step went from 45.5 to 36.6 ms on one thread
-(docs/performance.md). Peak memory does not grow: what is kept is what the previous step
-used. Replay buffers and checkpoint files (> 32 MiB) are still mapped and unmapped as before.
-On a C library without `mallopt` (macOS, musl) it does nothing.
+thresholds settle in some runs and not in others). `keep_freed_memory()` raises the trim
+threshold to 1 GiB and fixes the mmap threshold at glibc's maximum (32 MiB), so freed
+activations stay in the heap and the next step reuses them warm: 0-30 faults per step, and
+the step went from 45.5 to 36.6 ms on one thread (docs/performance.md). Peak memory does not
+grow: what is kept is what the previous step used. Replay buffers and checkpoint files
+(> 32 MiB) are still mapped and unmapped as before. On a C library without `mallopt` (macOS,
+musl) it does nothing.
 """
 
 from __future__ import annotations
