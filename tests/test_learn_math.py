@@ -13,6 +13,7 @@ from safetensors.torch import save as st_save
 from pfdrl_cli.errors import DataError
 from pfdrl_cli.learn import LearnerConfig, StackedMaddpg, greedy_policy
 from pfdrl_cli.learn.buffer import Batch
+from pfdrl_cli.learn.maddpg import run_passes
 from pfdrl_cli.sim import physics
 
 N, M = 3, 4  # 3 agents exercise the joint-action masking better than 2
@@ -165,7 +166,7 @@ def test_target_update_follows_eqs_12_13_and_algorithm_1() -> None:
         theta, mu = learner.theta.flat.detach().clone(), learner.mu.flat.detach().clone()
         theta_t, mu_t = learner.theta_target.clone(), learner.mu_target.clone()
         _, x = sample(learner)
-        learner._targets_and_aggregation(True, x)
+        learner._targets_and_aggregation(True, [x])
         g_theta, g_mu = theta.mean(0, keepdim=True), mu.mean(0, keepdim=True)
         if algo == "maddpg":
             src_theta, src_mu, eval_theta = theta, mu, theta
@@ -206,19 +207,35 @@ def test_alpha_zero_with_eval_personalisation_is_f_maddpg() -> None:
 
 
 def test_stacked_runs_equal_each_run_alone() -> None:
-    # Same data in every run; the runs differ by seed (init and sampling).
+    # Same data in every run; the runs differ by seed (init and sampling). The stacked runs are
+    # computed in one pass and in passes of one run each (StackedMaddpg.passes): the same bits.
+    seeds = (3, 11, 5)
     for algo in ("maddpg", "pf-maddpg", "apf-maddpg"):
-        stacked = make(seeds=(3, 11), algo=algo)
-        train(stacked, 5)
-        sd = stacked.state_dict()
-        for r, seed in enumerate((3, 11)):
-            alone = make(seeds=(seed,), algo=algo)
-            train(alone, 5)
-            sa = alone.state_dict()
-            for k, v in sa.items():
-                if k.startswith(("actor.", "critic.", "adam.")) and v.dim() >= 2:
-                    assert torch.equal(sd[k][r], v[0]), (algo, k)
-            assert torch.equal(sd["alpha"][r], sa["alpha"][0])
+        alone = []
+        for seed in seeds:
+            learner = make(seeds=(seed,), algo=algo)
+            train(learner, 5)
+            alone.append(learner.state_dict())
+        for runs_per_pass in (3, 1):
+            stacked = make(seeds=seeds, algo=algo)
+            stacked.set_runs_per_pass(runs_per_pass)
+            assert len(stacked.passes) == 3 // runs_per_pass
+            train(stacked, 5)
+            sd = stacked.state_dict()
+            for r, sa in enumerate(alone):
+                for k, v in sa.items():
+                    if k.startswith(("actor.", "critic.", "adam.")) and v.dim() >= 2:
+                        assert torch.equal(sd[k][r], v[0]), (algo, runs_per_pass, k)
+                assert torch.equal(sd["alpha"][r], sa["alpha"][0])
+
+
+def test_run_passes_split_the_runs_evenly_on_the_cpu_and_not_on_a_gpu() -> None:
+    cpu, gpu = torch.device("cpu"), torch.device("cuda")
+    assert run_passes(10, cpu) == [(0, 2), (2, 4), (4, 6), (6, 8), (8, 10)]
+    assert run_passes(5, cpu) == [(0, 2), (2, 5)]
+    assert run_passes(3, cpu) == [(0, 3)] and run_passes(1, cpu) == [(0, 1)]
+    assert run_passes(7, cpu, runs_per_pass=3) == [(0, 3), (3, 7)]
+    assert run_passes(10, gpu) == [(0, 10)]
 
 
 def test_same_seed_same_updates_and_different_seed_differs() -> None:

@@ -101,7 +101,7 @@ class ReplayBuffer:
                        for k, _ in self.ORDERS} if sort_users else {}
         self.ptr = 0  # next write position
         self.size = 0  # filled positions
-        self._out: dict[str, torch.Tensor] = {}
+        self._out: dict[tuple[str, int, int], torch.Tensor] = {}
 
     def __len__(self) -> int:
         return self.size
@@ -151,24 +151,30 @@ class ReplayBuffer:
         z = splitmix64(splitmix64(j)[None, :] ^ keys.to(self.device)[:, None])
         return (z & 0x7FFFFFFFFFFFFFFF) % self.size
 
-    def sample(self, idx: torch.Tensor) -> Batch:
-        """Gather positions idx [R, B] of every run into reused batch tensors."""
+    def sample(self, idx: torch.Tensor, first_run: int = 0) -> Batch:
+        """Gather positions idx [R', B] of runs first_run .. first_run + R' - 1 (default: all R).
+
+        The float fields go into batch tensors kept per (first_run, R', B) and reused by the
+        next call for the same runs, so a Batch is valid until then: a gradient step's passes
+        each keep theirs (APF-MADDPG reads them all again after the step, and the prepared
+        inputs can be views of them)."""
         R, B = idx.shape
-        flat = (idx + torch.arange(R, device=self.device)[:, None] * self.capacity).reshape(-1)
+        runs = torch.arange(first_run, first_run + R, device=self.device)
+        flat = (idx + runs[:, None] * self.capacity).reshape(-1)
         out = {}
         for k, buf in self.data.items():
             shp = self.shapes[k]
-            o = self._out.get(k)
-            if o is None or o.shape[0] != R * B:
-                o = self._out[k] = torch.empty((R * B,) + shp, dtype=torch.float32, device=self.device)
-            torch.index_select(buf.view((R * self.capacity,) + shp), 0, flat, out=o)
+            o = self._out.get((k, first_run, R * B))
+            if o is None:
+                o = self._out[(k, first_run, R * B)] = torch.empty((R * B,) + shp, dtype=torch.float32, device=self.device)
+            torch.index_select(buf.view((self.runs * self.capacity,) + shp), 0, flat, out=o)
             out[k] = o.view((R, B) + shp)
         if self.orders:  # rows (r * C + idx[r, b]) * N + n laid out [R, N, B]: per agent, as the nets read them
             N = self.num_agents
             agent_rows = (flat.view(R, 1, B) * N + torch.arange(N, device=self.device).view(1, N, 1)).reshape(-1)
             for k, buf in self.orders.items():
                 M = buf.shape[-1]
-                out[k] = buf.view(R * self.capacity * N, M).index_select(0, agent_rows).view(R, N, B, M).long()
+                out[k] = buf.view(self.runs * self.capacity * N, M).index_select(0, agent_rows).view(R, N, B, M).long()
         return Batch(**out)
 
     def _user_order(self, state: torch.Tensor) -> torch.Tensor:

@@ -35,7 +35,7 @@ class StackedMaddpg:
     """R independent runs of one algorithm, each with N agents, trained as one learner."""
 
     def __init__(self, config: LearnerConfig, obs_index: np.ndarray, state_dim: int,
-                 seeds: Sequence[int] = (0,)) -> None:
+                 seeds: Sequence[int] = (0,), runs_per_pass: int | None = None) -> None:
         self.config = cfg = config
         obs_index = np.asarray(obs_index)
         if obs_index.ndim != 2 or obs_index.min() < 0 or obs_index.max() >= state_dim:
@@ -72,6 +72,7 @@ class StackedMaddpg:
         mu = nets.init_flat(self.critic_layout, self.R, gens, shared).to(dev)
         self.theta = nets.Stack(self.actor_layout, theta)  # actor evaluation nets theta_n
         self.mu = nets.Stack(self.critic_layout, mu, split_first=self.state_dim)  # critic evaluation nets mu_n
+        self.set_runs_per_pass(runs_per_pass)
         self.theta_target = theta.clone()  # theta'_n
         self.mu_target = mu.clone()  # mu'_n
         # fused Adam: measured fastest on 2 CPU threads (116 us vs 316 us foreach, 327 us for-loop)
@@ -87,6 +88,17 @@ class StackedMaddpg:
         self.counters = {"updates": 0, "rounds": 0, "aggregations": 0, "samples": 0, "comm_bytes": 0}
         eye = torch.eye(self.N, dtype=torch.bool, device=dev)
         self._own = eye.view(1, self.N, 1, self.N, 1)  # [1, n, 1, j, 1]: j == n
+
+    def set_runs_per_pass(self, runs_per_pass: int | None = None) -> None:
+        """Split each gradient step's work into passes of about `runs_per_pass` runs (None: the
+        default for the device, see `run_passes`). Only the speed changes: run r's numbers are
+        the same whichever pass computes them (each run's rows are computed alone or stacked
+        bit for bit, tests/test_learn_train.py), and Adam, clipping and the target updates
+        still treat all R runs in one op each."""
+        N = self.N
+        self.passes = run_passes(self.R, self.device, runs_per_pass)
+        self._pass_stacks = [(self.theta.rows(r0 * N, r1 * N), self.mu.rows(r0 * N, r1 * N))
+                             for r0, r1 in self.passes]
 
     # ---------------------------------------------------------------- acting and storing
     def act(self, obs: np.ndarray, noise_std: float = 0.0,
@@ -208,12 +220,15 @@ class StackedMaddpg:
         return counts / counts.sum(1, keepdim=True)
 
     # ---------------------------------------------------------------- one gradient step
+    # The helpers below take tensors of any number R' of runs (leading axis; a pass's runs) and
+    # return rows r' * N + n for its R' * N networks.
     def _expand(self, t: Tensor) -> Tensor:
-        """[R, ...] -> [G, ...]: the same tensor for each of a run's N agents."""
-        return t.unsqueeze(1).expand(self.R, self.N, *t.shape[1:]).reshape(self.G, *t.shape[1:])
+        """[R', ...] -> [R' * N, ...]: the same tensor for each of a run's N agents."""
+        R, N = t.shape[0], self.N
+        return t.unsqueeze(1).expand(R, N, *t.shape[1:]).reshape(R * N, *t.shape[1:])
 
     def _joint(self, action: Tensor) -> Tensor:
-        """Critic action input [G, B, 2N] from the joint action [R, B, N, 2].
+        """Critic action input [R' * N, B, 2N] from the joint action [R', B, N, 2].
 
         raw: (a_1..a_N) for every agent n, as eq 8 writes it; ego: (a_n, then a_j for j != n in
         index order), the order of o_n's UAV block.
@@ -222,14 +237,14 @@ class StackedMaddpg:
         if not self.ego:
             return self._expand(action.reshape(R, B, 2 * N))
         own_first = action[:, :, self.uav_order.reshape(-1)].view(R, B, N, 2 * N)  # [r, b, n, (j, xy)]
-        return own_first.transpose(1, 2).reshape(self.G, B, 2 * N)
+        return own_first.transpose(1, 2).reshape(R * N, B, 2 * N)
 
     def _per_agent(self, t: Tensor) -> Tensor:
-        """[R, B, N, ...] -> [G, B, ...]."""
-        return t.transpose(1, 2).reshape(self.G, t.shape[1], *t.shape[3:])
+        """[R', B, N, ...] -> [R' * N, B, ...]."""
+        return t.transpose(1, 2).reshape(t.shape[0] * self.N, t.shape[1], *t.shape[3:])
 
     def _obs(self, state: Tensor, order: Tensor | None = None) -> Tensor:
-        """Actor input encode(o_n), o_n = s[obs_index[n]]: [R, B, S] -> [G, B, obs_dim].
+        """Actor input encode(o_n), o_n = s[obs_index[n]]: [R', B, S] -> [R' * N, B, obs_dim].
 
         Gathering rows of s^T [R, S, B] copies whole rows; gathering columns of s is ~4x slower.
         With `raw` the result is a transposed view (fine for bmm). `order` [R, N, B, M] is the
@@ -240,7 +255,7 @@ class StackedMaddpg:
             return ego_from_state(state, order, self.uav_order)
         R, B = state.shape[:2]
         rows = state.transpose(1, 2).contiguous().index_select(1, self.obs_index.reshape(-1))
-        return encode(rows.view(self.G, self.obs_dim, B).transpose(1, 2), self.N, self.config.obs_encoding)
+        return encode(rows.view(R * self.N, self.obs_dim, B).transpose(1, 2), self.N, self.config.obs_encoding)
 
     def _split(self, mu: nets.Layers | nets.Stack) -> tuple[nets.Layers, Tensor, Tensor]:
         """(layers, w_0[:S], w_0[S:]) of critic parameters given as layers or a Stack."""
@@ -255,24 +270,25 @@ class StackedMaddpg:
         The action term is added in place (baddbmm's backward keeps its inputs, not its addend):
         the same sums as out of place, without copying [G, B, H] once more."""
         layers, w0s, w0a = self._split(mu)
-        return torch.baddbmm(layers[0][1], state_g, w0s).baddbmm_(joint_action, w0a)
+        return nets.affine(state_g, w0s, layers[0][1], "after").baddbmm_(joint_action, w0a)
 
     def _critic_tail(self, mu: nets.Layers, pre: Tensor) -> Tensor:
-        """Q [G, B] from the first-layer pre-activation."""
-        return nets.forward(mu[1:], torch.relu(pre)).squeeze(-1)
+        """Q [G, B] from the first-layer pre-activation (minibatch rows: `bias` "after", nets.affine)."""
+        return nets.forward(mu[1:], torch.relu(pre), bias="after").squeeze(-1)
 
-    def _prepare(self, batch: Batch) -> dict[str, Tensor]:
-        """Per-agent views of a sampled batch and the eq 9 targets y [G, B]."""
-        R, N, B, cfg = self.R, self.N, batch.state.shape[1], self.config
+    def _prepare(self, batch: Batch, rows: slice = slice(None)) -> dict[str, Tensor]:
+        """Per-agent views of a sampled batch of R' runs and the eq 9 targets y [R' * N, B];
+        `rows` are those runs' rows of the stacked networks (the default: all R runs)."""
+        (R, B), N, cfg = batch.state.shape[:2], self.N, self.config
         with torch.no_grad():
             obs_next = self._obs(batch.next_state, batch.next_order)
-            a_next = torch.tanh(nets.forward(nets.views(self.theta_target, self.actor_layout),
-                                             obs_next))  # a'_j = pi'_j(o'_j)
+            a_next = torch.tanh(nets.forward(nets.views(self.theta_target[rows], self.actor_layout),
+                                             obs_next, bias="after"))  # a'_j = pi'_j(o'_j)
             joint_next = self._joint(a_next.view(R, N, B, 2).transpose(1, 2))
-            mu_t = nets.views(self.mu_target, self.critic_layout)
+            mu_t = nets.views(self.mu_target[rows], self.critic_layout)
             state_next = obs_next if self.ego else self._expand(batch.next_state)
             q_next = self._critic_tail(mu_t, self._critic_pre(mu_t, state_next, joint_next))
-            reward = batch.reward.transpose(1, 2).reshape(self.G, B)
+            reward = batch.reward.transpose(1, 2).reshape(R * N, B)
             not_done = 1.0 - self._expand(batch.terminated)
             if cfg.n_step == 1:
                 y = reward + cfg.gamma * not_done * q_next  # eq 9 (bootstraps through time limits)
@@ -284,8 +300,9 @@ class StackedMaddpg:
                 "own_action": self._per_agent(batch.action), "y": y}
 
     def _losses(self, theta: nets.Layers, mu: nets.Stack, x: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """Critic loss (eq 10) and actor loss (eq 11) per agent [G], from the same parameters."""
-        R, N, G = self.R, self.N, self.G
+        """Critic loss (eq 10) and actor loss (eq 11) per agent [G'], from the same parameters
+        (the G' = R' * N networks of `theta` and `mu`, the rows `x` was prepared for)."""
+        N = self.N
         pre = self._critic_pre(mu, x["state"], x["joint_action"])  # Q_n(s, a_1..a_N), buffer actions
         layers, _, w0a = self._split(mu)
         critic_loss = (x["y"] - self._critic_tail(layers, pre)).pow(2).mean(1)  # eq 10
@@ -293,13 +310,13 @@ class StackedMaddpg:
         # (openai/maddpg). Swapping a_n in the joint action only changes the first layer by
         # (pi_n - a_n) @ w_0[rows of a_n], so that is all that is recomputed; the critic is
         # detached (the actor loss never moves mu), and row n uses critic n only.
-        h = nets.forward(theta, x["obs"])  # [G, B, 2] pre-tanh actor output
+        h = nets.forward(theta, x["obs"], bias="after")  # [G, B, 2] pre-tanh actor output
         pi = torch.tanh(h)
         if self.ego:  # own-first joint action: a_n is rows 0-1 for every agent
             w_own = w0a.detach()[:, :2]
         else:
-            w_rnj = w0a.detach().reshape(R, N, N, 2, -1)  # [r, n, j, 2, H]
-            w_own = w_rnj.diagonal(dim1=1, dim2=2).permute(0, 3, 1, 2).reshape(G, 2, -1)  # j == n
+            w_rnj = w0a.detach().reshape(-1, N, N, 2, w0a.shape[-1])  # [r, n, j, 2, H]
+            w_own = w_rnj.diagonal(dim1=1, dim2=2).permute(0, 3, 1, 2).reshape(w0a.shape[0], 2, -1)  # j == n
         # in place on pre's memory (relu(pre) above has its own result, and nothing saved pre):
         # the same sums as a new tensor, one [G, B, H] copy fewer
         pre_pi = pre.detach().baddbmm_(pi - x["own_action"], w_own)
@@ -314,21 +331,27 @@ class StackedMaddpg:
         coef = (self.config.grad_clip / (grad.norm(dim=1) + 1e-6)).clamp_(max=1.0)
         grad.mul_(coef[:, None])
 
-    def _gradient_step(self) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
-        cfg = self.config
+    def _gradient_step(self) -> tuple[Tensor, Tensor, list[dict[str, Tensor]]]:
+        """One gradient step of all runs; returns the losses [G] and each pass's prepared batch."""
+        cfg, N = self.config, self.N
         idx = self.buffer.sample_indices(self.keys, self.counters["samples"], cfg.batch_size)
         self.counters["samples"] += 1
-        x = self._prepare(self.buffer.sample(idx))
-        critic_loss, actor_loss = self._losses(self.theta.layers, self.mu, x)
-        # Agent n's losses depend only on row n of theta and mu, so one backward pass of the sum
-        # gives every agent the gradient of its own losses (eqs 10-11).
-        nets.backward(critic_loss.sum() + actor_loss.sum(), (self.theta, self.mu))
+        critic, actor, xs = [], [], []
+        for (r0, r1), (theta, mu) in zip(self.passes, self._pass_stacks, strict=True):
+            x = self._prepare(self.buffer.sample(idx[r0:r1], first_run=r0), slice(r0 * N, r1 * N))
+            critic_loss, actor_loss = self._losses(theta.layers, mu, x)
+            # Agent n's losses depend only on row n of theta and mu, so one backward pass of the
+            # sum gives every agent the gradient of its own losses (eqs 10-11), into its rows.
+            nets.backward(critic_loss.sum() + actor_loss.sum(), (theta, mu))
+            critic.append(critic_loss.detach())
+            actor.append(actor_loss.detach())
+            xs.append(x)
         if cfg.grad_clip > 0:
             self._clip_per_agent(self.theta.grad)
             self._clip_per_agent(self.mu.grad)
         self.optimizer.step()
         self.counters["updates"] += 1
-        return critic_loss.detach(), actor_loss.detach(), x
+        return torch.cat(critic), torch.cat(actor), xs
 
     # ---------------------------------------------------------------- eqs 12-18
     def fedavg(self, p: Tensor) -> Tensor:
@@ -343,7 +366,8 @@ class StackedMaddpg:
         return alpha * local + (1 - alpha) * global_
 
     @torch.no_grad()
-    def _targets_and_aggregation(self, aggregate: bool, x: dict[str, Tensor]) -> None:
+    def _targets_and_aggregation(self, aggregate: bool, xs: list[dict[str, Tensor]]) -> None:
+        """Eqs 12-18 after a gradient step; `xs` are its passes' batches (APF-MADDPG's alpha step)."""
         cfg = self.config
         theta, mu = self.theta.flat, self.mu.flat
         src_theta, src_mu = theta, mu
@@ -356,7 +380,7 @@ class StackedMaddpg:
                 star_theta = self._mix(theta, g_theta)  # eq 17
                 star_mu = self._mix(mu, g_mu)  # eq 18
                 if cfg.algo == "apf-maddpg":
-                    self._adapt_alpha(star_theta, star_mu, g_theta, g_mu, x)
+                    self._adapt_alpha(star_theta, star_mu, g_theta, g_mu, xs)
                 if cfg.personalize == "eval":  # second reading of eq 16: theta*_n replaces theta_n
                     theta.copy_(star_theta)
                     mu.copy_(star_mu)
@@ -369,7 +393,7 @@ class StackedMaddpg:
         self.mu_target.mul_(1 - tau).add_(src_mu, alpha=tau)  # eq 13
 
     def _adapt_alpha(self, star_theta: Tensor, star_mu: Tensor, g_theta: Tensor, g_mu: Tensor,
-                     x: dict[str, Tensor]) -> None:
+                     xs: list[dict[str, Tensor]]) -> None:
         """APFL step: alpha_n <- clip(alpha_n - eta * dL/dalpha_n, 0, 1).
 
         dL/dalpha_n = <theta_n - theta_global, grad L(theta*_n)> for L = the actor loss at
@@ -377,11 +401,14 @@ class StackedMaddpg:
         is taken as a cosine (divided by both norms) so the two losses count equally whatever
         their scales, and eta is a step in alpha units.
         """
+        N = self.N
         ts = nets.Stack(self.actor_layout, star_theta.clone())
         ms = nets.Stack(self.critic_layout, star_mu.clone(), split_first=self.state_dim)
         with torch.enable_grad():
-            critic_loss, actor_loss = self._losses(ts.layers, ms, x)
-            nets.backward(critic_loss.sum() + actor_loss.sum(), (ts, ms))
+            for (r0, r1), x in zip(self.passes, xs, strict=True):
+                ts_p, ms_p = ts.rows(r0 * N, r1 * N), ms.rows(r0 * N, r1 * N)
+                critic_loss, actor_loss = self._losses(ts_p.layers, ms_p, x)
+                nets.backward(critic_loss.sum() + actor_loss.sum(), (ts_p, ms_p))
 
         def cosine(d: Tensor, g: Tensor) -> Tensor:
             return (d * g).sum(1) / (d.norm(dim=1) * g.norm(dim=1) + 1e-12)
@@ -413,10 +440,10 @@ class StackedMaddpg:
         critic_sum = torch.zeros(self.G, device=self.device)
         actor_sum = torch.zeros(self.G, device=self.device)
         for i in range(cfg.updates_per_step):
-            critic_loss, actor_loss, x = self._gradient_step()
+            critic_loss, actor_loss, xs = self._gradient_step()
             critic_sum += critic_loss
             actor_sum += actor_loss
-            self._targets_and_aggregation(aggregate and i == cfg.updates_per_step - 1, x)
+            self._targets_and_aggregation(aggregate and i == cfg.updates_per_step - 1, xs)
         self.counters["rounds"] += 1
         k = cfg.updates_per_step
         return {
@@ -558,3 +585,22 @@ def checkpoint_config(sd: Mapping[str, Tensor]) -> dict[str, Any]:
     except (KeyError, ValueError) as e:
         raise DataError(f"not a pfdrl learner checkpoint: {e}") from e
     return {**LEGACY_DEFAULTS, **meta["config"]}
+
+
+RUNS_PER_PASS_CPU = 2  # measured fastest per run at paper-45 on one CPU thread (docs/performance.md)
+
+
+def run_passes(runs: int, device: torch.device, runs_per_pass: int | None = None) -> list[tuple[int, int]]:
+    """Run ranges [(r0, r1)] a gradient step computes one after the other.
+
+    On the CPU the default is passes of about RUNS_PER_PASS_CPU runs (R // 2 passes of sizes
+    differing by at most one): a pass's activations ([2 N, B, 64] floats, 0.5 MB at N = 4,
+    B = 256) stay in the core's cache between the ops that write and read them, and at R = 10
+    five passes of two runs cost 11% less per run than one pass of ten. Elsewhere (a GPU wants
+    the largest batches) the default is one pass of all runs.
+    """
+    if runs_per_pass is None:
+        runs_per_pass = RUNS_PER_PASS_CPU if device.type == "cpu" else runs
+    count = max(1, runs // max(1, runs_per_pass))
+    bounds = [runs * i // count for i in range(count + 1)]
+    return list(zip(bounds[:-1], bounds[1:], strict=True))

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -65,10 +65,13 @@ class Stack:
     """One family (all actors or all critics): parameters `flat [G, P]`, `grad [G, P]`, and
     leaf per-layer `layers` that alias `flat` (Adam's in-place steps on `flat` move them too)."""
 
-    def __init__(self, layout: Layout, flat: torch.Tensor, split_first: int | None = None) -> None:
-        self.layout, self.flat = layout, flat
-        self.grad = torch.zeros_like(flat)
-        self.flat.grad = self.grad
+    def __init__(self, layout: Layout, flat: torch.Tensor, split_first: int | None = None,
+                 grad: torch.Tensor | None = None) -> None:
+        self.layout, self.flat, self._split_first = layout, flat, split_first
+        if grad is None:  # a family of its own: the optimiser reads flat.grad
+            grad = torch.zeros_like(flat)
+            flat.grad = grad
+        self.grad = grad
         self.layers: Layers = [(w.requires_grad_(True), b.requires_grad_(True))
                                for w, b in views(flat.detach(), layout)]
         self._grad_views = [t for wb in views(self.grad, layout) for t in wb]
@@ -80,6 +83,12 @@ class Stack:
             self.split = (w0.detach()[:, :k].requires_grad_(True), w0.detach()[:, k:].requires_grad_(True))
             gw0 = self._grad_views[0]
             self._grad_views[0:1] = [gw0[:, :k], gw0[:, k:]]
+
+    def rows(self, start: int, stop: int) -> Stack:
+        """Networks start:stop as a Stack of their own whose leaves and `grad` alias this one's
+        rows (a backward pass through it fills those rows of `grad`)."""
+        return Stack(replace(self.layout, count=stop - start), self.flat[start:stop], self._split_first,
+                     self.grad[start:stop])
 
     def leaves(self) -> list[torch.Tensor]:
         first = list(self.split) if self.split is not None else [self.layers[0][0]]
@@ -115,16 +124,32 @@ def init_flat(layout: Layout, runs: int, generators: Sequence[torch.Generator], 
     return flat
 
 
+def affine(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, bias: str = "into") -> torch.Tensor:
+    """x @ w + b for x [G, B, in], w [G, in, out], b [G, 1, out] (or any addend of x @ w's shape).
+
+    bias "into": torch.baddbmm(b, x, w), the product accumulated onto the broadcast bias.
+    bias "after": torch.bmm(x, w).add_(b), in place on bmm's output (bmm's backward needs its
+    inputs, not its result). For minibatch rows (B > 1) the two give the same float32 sums bit
+    for bit (checked at every layer shape of the networks, and whole trainings match), and
+    "after" is 4% faster per gradient step at paper-45 (baddbmm first copies the broadcast
+    bias into its output, one more pass over [G, B, out]; docs/performance.md). For a single
+    row (B = 1, acting in one env) MKL's sums differ in the last bit, so acting and evaluation
+    keep "into" and the trained numbers stay those of earlier versions.
+    """
+    return torch.baddbmm(b, x, w) if bias == "into" else torch.bmm(x, w).add_(b)
+
+
 def forward(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor,
-            first: torch.Tensor | None = None) -> torch.Tensor:
-    """ReLU MLP on x [G, B, in] -> [G, B, out] (no output activation).
+            first: torch.Tensor | None = None, bias: str = "into") -> torch.Tensor:
+    """ReLU MLP on x [G, B, in] -> [G, B, out] (no output activation); `bias` as in `affine`.
 
     `first`, when given, replaces b_0 as the addend of the first layer (the critic passes
     b_0 + s @ w_0[:S] there and x = the joint action).
     """
     h = x
     for i, (w, b) in enumerate(layers):
-        h = torch.baddbmm(first if i == 0 and first is not None else b, h, w)
+        h = affine(h, w, first if i == 0 and first is not None else b, bias)
         if i < len(layers) - 1:
             h = torch.relu_(h)  # in place: baddbmm's backward does not need its output
     return h
+
