@@ -236,7 +236,7 @@ class StackedMaddpg:
         R, B, N = action.shape[0], action.shape[1], self.N
         if not self.ego:
             return self._expand(action.reshape(R, B, 2 * N))
-        own_first = action[:, :, self.uav_order.reshape(-1)].view(R, B, N, 2 * N)  # [r, b, n, (j, xy)]
+        own_first = action.index_select(2, self.uav_order.reshape(-1)).view(R, B, N, 2 * N)  # [r, b, n, (j, xy)]
         return own_first.transpose(1, 2).reshape(R * N, B, 2 * N)
 
     def _per_agent(self, t: Tensor) -> Tensor:
