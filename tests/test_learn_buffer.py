@@ -42,6 +42,22 @@ def test_sample_gathers_the_right_rows_per_run() -> None:
     assert b.reward[1, 2].tolist() == [1006, 1006]
 
 
+def test_sample_of_some_runs_reads_those_runs_and_keeps_each_passs_batch() -> None:
+    buf = ReplayBuffer(runs=3, capacity=8, state_dim=3, num_agents=2)
+    _fill(buf, 0, 8)
+    idx = torch.tensor([[7, 0, 3], [1, 1, 6], [2, 5, 4]])
+    whole = buf.sample(idx)
+    want = whole.state.clone()
+    first = buf.sample(idx[1:2], first_run=1)  # run 1 alone
+    last = buf.sample(idx[1:], first_run=1)  # runs 1-2
+    assert first.state[:, :, 0].tolist() == [[1001, 1001, 1006]]
+    assert torch.equal(last.state, want[1:]) and torch.equal(last.reward, whole.reward[1:])
+    assert torch.equal(first.state, want[1:2])  # not overwritten by the later sample of other runs
+    assert torch.equal(whole.state, want)
+    with pytest.raises(ValueError, match="not all among"):
+        buf.sample(idx[:2], first_run=2)
+
+
 def test_add_rejects_wrong_shapes() -> None:
     buf = ReplayBuffer(runs=1, capacity=8, state_dim=3, num_agents=2)
     with pytest.raises(ValueError, match="action must have shape"):

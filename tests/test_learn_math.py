@@ -208,18 +208,19 @@ def test_alpha_zero_with_eval_personalisation_is_f_maddpg() -> None:
 
 def test_stacked_runs_equal_each_run_alone() -> None:
     # Same data in every run; the runs differ by seed (init and sampling). The stacked runs are
-    # computed in one pass and in passes of one run each (StackedMaddpg.passes): the same bits.
-    seeds = (3, 11, 5)
+    # computed in one pass, in passes of 2 + 3 runs (the CPU default's split) and of one run each
+    # (StackedMaddpg.passes): the same bits.
+    seeds = (3, 11, 5, 8, 2)
     for algo in ("maddpg", "pf-maddpg", "apf-maddpg"):
         alone = []
         for seed in seeds:
             learner = make(seeds=(seed,), algo=algo)
             train(learner, 5)
             alone.append(learner.state_dict())
-        for runs_per_pass in (3, 1):
+        for runs_per_pass in (5, 2, 1):
             stacked = make(seeds=seeds, algo=algo)
             stacked.set_runs_per_pass(runs_per_pass)
-            assert len(stacked.passes) == 3 // runs_per_pass
+            assert len(stacked.passes) == 5 // runs_per_pass
             train(stacked, 5)
             sd = stacked.state_dict()
             for r, sa in enumerate(alone):
@@ -236,6 +237,8 @@ def test_run_passes_split_the_runs_evenly_on_the_cpu_and_not_on_a_gpu() -> None:
     assert run_passes(3, cpu) == [(0, 3)] and run_passes(1, cpu) == [(0, 1)]
     assert run_passes(7, cpu, runs_per_pass=3) == [(0, 3), (3, 7)]
     assert run_passes(10, gpu) == [(0, 10)]
+    with pytest.raises(ValueError, match="runs_per_pass"):
+        run_passes(4, cpu, runs_per_pass=0)
 
 
 def test_same_seed_same_updates_and_different_seed_differs() -> None:

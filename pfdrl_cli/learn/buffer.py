@@ -101,7 +101,7 @@ class ReplayBuffer:
                        for k, _ in self.ORDERS} if sort_users else {}
         self.ptr = 0  # next write position
         self.size = 0  # filled positions
-        self._out: dict[tuple[str, int, int], torch.Tensor] = {}
+        self._out: dict[tuple[str, int, int, int], torch.Tensor] = {}
 
     def __len__(self) -> int:
         return self.size
@@ -159,14 +159,17 @@ class ReplayBuffer:
         each keep theirs (APF-MADDPG reads them all again after the step, and the prepared
         inputs can be views of them)."""
         R, B = idx.shape
+        if not 0 <= first_run <= self.runs - R:
+            raise ValueError(f"runs {first_run}..{first_run + R - 1} are not all among this buffer's {self.runs}")
         runs = torch.arange(first_run, first_run + R, device=self.device)
         flat = (idx + runs[:, None] * self.capacity).reshape(-1)
         out = {}
         for k, buf in self.data.items():
             shp = self.shapes[k]
-            o = self._out.get((k, first_run, R * B))
+            key = (k, first_run, R, B)
+            o = self._out.get(key)
             if o is None:
-                o = self._out[(k, first_run, R * B)] = torch.empty((R * B,) + shp, dtype=torch.float32, device=self.device)
+                o = self._out[key] = torch.empty((R * B,) + shp, dtype=torch.float32, device=self.device)
             torch.index_select(buf.view((self.runs * self.capacity,) + shp), 0, flat, out=o)
             out[k] = o.view((R, B) + shp)
         if self.orders:  # rows (r * C + idx[r, b]) * N + n laid out [R, N, B]: per agent, as the nets read them

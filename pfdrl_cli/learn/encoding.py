@@ -56,8 +56,8 @@ def ego_from_state(state: torch.Tensor, order: torch.Tensor, uav_order: torch.Te
     M = order.shape[-1]
     out = torch.empty(R, N, B, S // 2, dtype=torch.complex64, device=state.device)  # (x, y) pairs
     pairs = torch.view_as_complex(state.contiguous().view(R, B, S // 2, 2))  # [R, B, N + M]
-    # index_select, not advanced indexing: 3% of a gradient step less at paper-45 (profiled)
-    uav = pairs[..., :N].index_select(2, uav_order.reshape(-1)).view(R, B, N, N).transpose(1, 2)  # [R, N, B, N]: own first
+    # [R, N, B, N], own first; index_select, not advanced indexing: 3% of a gradient step less at paper-45
+    uav = pairs[..., :N].index_select(2, uav_order.reshape(-1)).view(R, B, N, N).transpose(1, 2)
     own = uav[..., :1]  # [R, N, B, 1]
     sorted_users = pairs[..., N:].unsqueeze(1).expand(R, N, B, M).gather(3, order)  # [R, N, B, M]
     # the users first: M of each row's N + M pairs in one streaming pass bring `out` into the

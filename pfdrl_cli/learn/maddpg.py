@@ -8,8 +8,9 @@ Shapes (R runs trained as one batched learner, N agents, G = R * N stacked netwo
 Federated aggregation never crosses runs: rows are reshaped to [R, N, P] and averaged over N.
 
 One gradient step (`_gradient_step`) reads top to bottom: sample -> eq 9 targets -> eq 10
-critic loss and eq 11 actor loss from the same pre-update parameters -> one backward pass ->
-per-agent clip -> Adam. The algorithm changes only `_targets_and_aggregation` (eqs 12-18).
+critic loss and eq 11 actor loss from the same pre-update parameters -> one backward pass
+(per pass of a few runs, `run_passes`) -> per-agent clip -> Adam. The algorithm changes only
+`_targets_and_aggregation` (eqs 12-18).
 Equations refer to the paper (docs/learners.md maps each to its line here).
 """
 
@@ -93,8 +94,8 @@ class StackedMaddpg:
         """Split each gradient step's work into passes of about `runs_per_pass` runs (None: the
         default for the device, see `run_passes`). Only the speed changes: run r's numbers are
         the same whichever pass computes them (each run's rows are computed alone or stacked
-        bit for bit, tests/test_learn_train.py), and Adam, clipping and the target updates
-        still treat all R runs in one op each."""
+        bit for bit: tests/test_learn_math.py::test_stacked_runs_equal_each_run_alone), and
+        Adam, clipping and the target updates still treat all R runs in one op each."""
         N = self.N
         self.passes = run_passes(self.R, self.device, runs_per_pass)
         self._pass_stacks = [(self.theta.rows(r0 * N, r1 * N), self.mu.rows(r0 * N, r1 * N))
@@ -268,12 +269,13 @@ class StackedMaddpg:
         """First-layer pre-activation of Q_n(s, a_1..a_N): b_0 + s @ w_0[:S] + a @ w_0[S:].
 
         The action term is added in place (baddbmm's backward keeps its inputs, not its addend):
-        the same sums as out of place, without copying [G, B, H] once more."""
+        the same sums as out of place, without copying [G', B, H] once more (G' = R' * N, the
+        networks of the runs at hand)."""
         layers, w0s, w0a = self._split(mu)
         return nets.affine(state_g, w0s, layers[0][1], "after").baddbmm_(joint_action, w0a)
 
     def _critic_tail(self, mu: nets.Layers, pre: Tensor) -> Tensor:
-        """Q [G, B] from the first-layer pre-activation (minibatch rows: `bias` "after", nets.affine)."""
+        """Q [G', B] from the first-layer pre-activation (minibatch rows: `bias` "after", nets.affine)."""
         return nets.forward(mu[1:], torch.relu(pre), bias="after").squeeze(-1)
 
     def _prepare(self, batch: Batch, rows: slice = slice(None)) -> dict[str, Tensor]:
@@ -310,7 +312,7 @@ class StackedMaddpg:
         # (openai/maddpg). Swapping a_n in the joint action only changes the first layer by
         # (pi_n - a_n) @ w_0[rows of a_n], so that is all that is recomputed; the critic is
         # detached (the actor loss never moves mu), and row n uses critic n only.
-        h = nets.forward(theta, x["obs"], bias="after")  # [G, B, 2] pre-tanh actor output
+        h = nets.forward(theta, x["obs"], bias="after")  # [G', B, 2] pre-tanh actor output
         pi = torch.tanh(h)
         if self.ego:  # own-first joint action: a_n is rows 0-1 for every agent
             w_own = w0a.detach()[:, :2]
@@ -318,7 +320,7 @@ class StackedMaddpg:
             w_rnj = w0a.detach().reshape(-1, N, N, 2, w0a.shape[-1])  # [r, n, j, 2, H]
             w_own = w_rnj.diagonal(dim1=1, dim2=2).permute(0, 3, 1, 2).reshape(w0a.shape[0], 2, -1)  # j == n
         # in place on pre's memory (relu(pre) above has its own result, and nothing saved pre):
-        # the same sums as a new tensor, one [G, B, H] copy fewer
+        # the same sums as a new tensor, one [G', B, H] copy fewer
         pre_pi = pre.detach().baddbmm_(pi - x["own_action"], w_own)
         frozen = [(w.detach(), b.detach()) for w, b in layers]
         actor_loss = -self._critic_tail(frozen, pre_pi).mean(1)
@@ -367,7 +369,9 @@ class StackedMaddpg:
 
     @torch.no_grad()
     def _targets_and_aggregation(self, aggregate: bool, xs: list[dict[str, Tensor]]) -> None:
-        """Eqs 12-18 after a gradient step; `xs` are its passes' batches (APF-MADDPG's alpha step)."""
+        """Eqs 12-18 after a gradient step. `xs` are the prepared batches of that step's passes,
+        one per entry of `self.passes` in order (`_gradient_step` returns them; APF-MADDPG's
+        alpha step recomputes the losses on them)."""
         cfg = self.config
         theta, mu = self.theta.flat, self.mu.flat
         src_theta, src_mu = theta, mu
@@ -587,20 +591,23 @@ def checkpoint_config(sd: Mapping[str, Tensor]) -> dict[str, Any]:
     return {**LEGACY_DEFAULTS, **meta["config"]}
 
 
-RUNS_PER_PASS_CPU = 2  # measured fastest per run at paper-45 on one CPU thread (docs/performance.md)
+RUNS_PER_PASS_CPU = 2  # measured fastest per run at paper-45 (docs/performance.md, session 8)
 
 
 def run_passes(runs: int, device: torch.device, runs_per_pass: int | None = None) -> list[tuple[int, int]]:
     """Run ranges [(r0, r1)] a gradient step computes one after the other.
 
-    On the CPU the default is passes of about RUNS_PER_PASS_CPU runs (R // 2 passes of sizes
-    differing by at most one): a pass's activations ([2 N, B, 64] floats, 0.5 MB at N = 4,
-    B = 256) stay in the core's cache between the ops that write and read them, and at R = 10
-    five passes of two runs cost 11% less per run than one pass of ten. Elsewhere (a GPU wants
-    the largest batches) the default is one pass of all runs.
+    `max(1, R // runs_per_pass)` passes of sizes differing by at most one. On the CPU the default
+    is RUNS_PER_PASS_CPU: a pass's activations ([2 N, B, H] floats, 0.5 MB at N = 4, B = 256,
+    H = 64) stay in the core's cache between the ops that write and read them, and at R = 10
+    five passes of two runs cost ~8% less per step than one pass of ten (paper-45, 1 and 2
+    threads; smaller passes lose it again to each pass's fixed ~1 ms of op overhead). Elsewhere
+    (a GPU wants the largest batches) the default is one pass of all runs.
     """
     if runs_per_pass is None:
         runs_per_pass = RUNS_PER_PASS_CPU if device.type == "cpu" else runs
-    count = max(1, runs // max(1, runs_per_pass))
+    if runs_per_pass < 1:
+        raise ValueError(f"runs_per_pass must be >= 1, got {runs_per_pass}")
+    count = max(1, runs // runs_per_pass)
     bounds = [runs * i // count for i in range(count + 1)]
     return list(zip(bounds[:-1], bounds[1:], strict=True))

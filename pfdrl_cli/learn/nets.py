@@ -2,8 +2,9 @@
 
 A network family lives in one float32 tensor `flat [G, P']` (P parameters, zero-padded to P'):
 row g = r * N + n is stacked network g, and layer i is the pair of views w_i [G, in_i, out_i] (x @ w, the transpose of
-nn.Linear.weight) and b_i [G, 1, out_i] into each row. Forward passes are `torch.baddbmm` over
-the G axis (strided batches are free for bmm), so there is no Python loop over agents or runs;
+nn.Linear.weight) and b_i [G, 1, out_i] into each row. Forward passes are `torch.bmm` over
+the G axis with the bias added by `affine` (strided batches are free for bmm), so there is no
+Python loop over agents or runs;
 Adam, per-agent clipping, aggregation, mixing and soft updates are single row-wise ops on `flat`.
 """
 
@@ -12,10 +13,12 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import torch
 
 Layers = list[tuple[torch.Tensor, torch.Tensor]]
+Bias = Literal["into", "after"]
 
 
 @dataclass(frozen=True)
@@ -124,32 +127,28 @@ def init_flat(layout: Layout, runs: int, generators: Sequence[torch.Generator], 
     return flat
 
 
-def affine(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, bias: str = "into") -> torch.Tensor:
+def affine(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, bias: Bias = "into") -> torch.Tensor:
     """x @ w + b for x [G, B, in], w [G, in, out], b [G, 1, out] (or any addend of x @ w's shape).
 
     bias "into": torch.baddbmm(b, x, w), the product accumulated onto the broadcast bias.
     bias "after": torch.bmm(x, w).add_(b), in place on bmm's output (bmm's backward needs its
-    inputs, not its result). For minibatch rows (B > 1) the two give the same float32 sums bit
-    for bit (checked at every layer shape of the networks, and whole trainings match), and
-    "after" is 4% faster per gradient step at paper-45 (baddbmm first copies the broadcast
-    bias into its output, one more pass over [G, B, out]; docs/performance.md). For a single
-    row (B = 1, acting in one env) MKL's sums differ in the last bit, so acting and evaluation
-    keep "into" and the trained numbers stay those of earlier versions.
+    inputs, not its result). "after" is 4% faster per gradient step at paper-45 (baddbmm first
+    copies the broadcast bias into its output, one more pass over [G, B, out]; docs/performance.md).
+    On this CPU build (MKL) the two give the same float32 sums for minibatch rows (B > 1),
+    checked at the layer shapes of paper-30/45 (B = 32, 256) and by whole trainings that match
+    tensor for tensor; for a single row (B = 1, acting in one env) they differ in the last bit,
+    so acting and evaluation keep "into". Elsewhere (other BLAS, a GPU, far larger layers whose
+    GEMM splits the inner sum) only the value, not the bits, is the same: that affects sameness
+    with earlier versions, not correctness.
     """
     return torch.baddbmm(b, x, w) if bias == "into" else torch.bmm(x, w).add_(b)
 
 
 def forward(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor,
-            first: torch.Tensor | None = None, bias: str = "into") -> torch.Tensor:
-    """ReLU MLP on x [G, B, in] -> [G, B, out] (no output activation); `bias` as in `affine`.
-
-    `first`, when given, replaces b_0 as the addend of the first layer (the critic passes
-    b_0 + s @ w_0[:S] there and x = the joint action).
-    """
+            bias: Bias = "into") -> torch.Tensor:
+    """ReLU MLP on x [G, B, in] -> [G, B, out] (no output activation); `bias` as in `affine`."""
     h = x
-    for i, (w, b) in enumerate(layers):
-        h = affine(h, w, first if i == 0 and first is not None else b, bias)
-        if i < len(layers) - 1:
-            h = torch.relu_(h)  # in place: baddbmm's backward does not need its output
-    return h
-
+    for w, b in layers[:-1]:
+        h = torch.relu_(affine(h, w, b, bias))  # in place: the product's backward needs its inputs only
+    w, b = layers[-1]
+    return affine(h, w, b, bias)
