@@ -1,8 +1,8 @@
 """One process-wide allocator setting for training: keep freed memory for the next gradient step.
 
 A gradient step of a 10-run learner allocates and frees ~30 activation tensors of 0.1-4 MB
-(measured with one pass of all runs; in passes of two runs, maddpg.run_passes, they are ~5x
-smaller and more numerous, and tests/test_heap.py checks the setting still holds).
+(measured with one pass of all runs; in passes of five runs, maddpg.run_passes, they are half
+that size and twice as many, and tests/test_heap.py checks the setting still holds).
 glibc's malloc returns blocks above its (dynamic) mmap threshold to the kernel when they are
 freed and trims the top of the heap, so the next step takes the same memory again through page
 faults, each page zeroed by the kernel: 7,437 faults (29 MB) per gradient step at paper-45,

@@ -208,7 +208,7 @@ def test_alpha_zero_with_eval_personalisation_is_f_maddpg() -> None:
 
 def test_stacked_runs_equal_each_run_alone() -> None:
     # Same data in every run; the runs differ by seed (init and sampling). The stacked runs are
-    # computed in one pass, in passes of 2 + 3 runs (the CPU default's split) and of one run each
+    # computed in one pass, in passes of 2 + 3 runs (uneven) and of one run each
     # (StackedMaddpg.passes): the same bits.
     seeds = (3, 11, 5, 8, 2)
     for algo in ("maddpg", "pf-maddpg", "apf-maddpg"):
@@ -232,9 +232,10 @@ def test_stacked_runs_equal_each_run_alone() -> None:
 
 def test_run_passes_split_the_runs_evenly_on_the_cpu_and_not_on_a_gpu() -> None:
     cpu, gpu = torch.device("cpu"), torch.device("cuda")
-    assert run_passes(10, cpu) == [(0, 2), (2, 4), (4, 6), (6, 8), (8, 10)]
-    assert run_passes(5, cpu) == [(0, 2), (2, 5)]
+    assert run_passes(10, cpu) == [(0, 5), (5, 10)]
+    assert run_passes(12, cpu) == [(0, 6), (6, 12)] and run_passes(15, cpu) == [(0, 5), (5, 10), (10, 15)]
     assert run_passes(3, cpu) == [(0, 3)] and run_passes(1, cpu) == [(0, 1)]
+    assert run_passes(5, cpu, runs_per_pass=2) == [(0, 2), (2, 5)]
     assert run_passes(7, cpu, runs_per_pass=3) == [(0, 3), (3, 7)]
     assert run_passes(10, gpu) == [(0, 10)]
     with pytest.raises(ValueError, match="runs_per_pass"):

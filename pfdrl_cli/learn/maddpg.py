@@ -591,18 +591,20 @@ def checkpoint_config(sd: Mapping[str, Tensor]) -> dict[str, Any]:
     return {**LEGACY_DEFAULTS, **meta["config"]}
 
 
-RUNS_PER_PASS_CPU = 2  # measured fastest per run at paper-45 (docs/performance.md, session 8)
+RUNS_PER_PASS_CPU = 5  # best or tied in every state measured at paper-45 (docs/performance.md, session 8)
 
 
 def run_passes(runs: int, device: torch.device, runs_per_pass: int | None = None) -> list[tuple[int, int]]:
     """Run ranges [(r0, r1)] a gradient step computes one after the other.
 
     `max(1, R // runs_per_pass)` passes of sizes differing by at most one. On the CPU the default
-    is RUNS_PER_PASS_CPU: a pass's activations ([2 N, B, H] floats, 0.5 MB at N = 4, B = 256,
-    H = 64) stay in the core's cache between the ops that write and read them, and at R = 10
-    five passes of two runs cost ~8% less per step than one pass of ten (paper-45, 1 and 2
-    threads; smaller passes lose it again to each pass's fixed ~1 ms of op overhead). Elsewhere
-    (a GPU wants the largest batches) the default is one pass of all runs.
+    is RUNS_PER_PASS_CPU: smaller passes keep more of their activations in the core's cache
+    between the ops that write and read them, but each pass adds ~1 ms of fixed op overhead.
+    At R = 10, paper-45, two passes of five runs took 4-7% less per step than one pass of ten
+    on one thread (alone, or beside another training process, in the machine's slower and
+    faster states) and the same on two threads; passes of two runs were 7% faster in the slower
+    state but 0-4% slower in the faster one. Elsewhere (a GPU wants the largest batches) the
+    default is one pass of all runs.
     """
     if runs_per_pass is None:
         runs_per_pass = RUNS_PER_PASS_CPU if device.type == "cpu" else runs
