@@ -9,8 +9,8 @@ import pytest
 
 from pfdrl_cli.heap import keep_freed_memory
 
-# Ten gradient steps of a 10-run paper-45 learner (a compare task's batch: the sizes where glibc's
-# own thresholds fall short), after ten warm-up steps; prints the page faults of the ten.
+# Twenty gradient steps of a 10-run paper-45 learner (a compare task's batch: the sizes where glibc's
+# own thresholds fall short), after ten warm-up steps; prints the page faults of each step.
 _PROBE = """
 import resource, sys
 import numpy as np
@@ -29,17 +29,19 @@ lr.buffer.add(states, rng.uniform(-1, 1, (R, 500, N, 2)), rng.normal(size=(R, 50
               np.roll(states, 1, axis=1), np.zeros((R, 500)))
 for step in range(1, 11):
     lr.maybe_update(step)
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for step in range(11, 21):
+faults = []
+for step in range(11, 31):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     lr.maybe_update(step)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(" ".join(map(str, faults)))
 """
 
 
-def _faults(mode: str) -> int:
+def _faults(mode: str) -> list[int]:
     # a fresh process each: a long test process's heap (and Python's own arenas) add stray faults
     out = subprocess.run([sys.executable, "-c", _PROBE, mode], capture_output=True, text=True, check=True)
-    return int(out.stdout.strip())
+    return [int(f) for f in out.stdout.split()]
 
 
 def test_gradient_steps_reuse_freed_memory_instead_of_faulting_it_in_again() -> None:
@@ -47,6 +49,10 @@ def test_gradient_steps_reuse_freed_memory_instead_of_faulting_it_in_again() -> 
         pytest.skip("no glibc mallopt here")
     assert keep_freed_memory()  # once per process; calling again is harmless
     kept = _faults("keep")
-    # measured in fresh processes: 0-302 faults with the setting; without it 641-41,369 (glibc's
-    # dynamic thresholds settle in some runs and not in others, so the run without is not asserted)
-    assert kept < 1_000, kept
+    # Measured in fresh processes (steps in passes of 5 runs, session 8): with the setting the
+    # median step faults 0 pages in every run; a few steps grow the heap by up to ~500 pages, 2-814
+    # in all over the 20 steps (1,082 over 10 in one CI run). Without it: medians 0-170 per step,
+    # 57-21,659 in all; glibc's dynamic thresholds settle in some runs and not in others, so the run
+    # without is not asserted. The failure this guards against faulted ~7,400 pages every step.
+    assert sorted(kept)[len(kept) // 2] <= 10, kept
+    assert sum(kept) < 5_000, kept
