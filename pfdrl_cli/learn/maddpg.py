@@ -36,7 +36,7 @@ class StackedMaddpg:
     """R independent runs of one algorithm, each with N agents, trained as one learner."""
 
     def __init__(self, config: LearnerConfig, obs_index: np.ndarray, state_dim: int,
-                 seeds: Sequence[int] = (0,), runs_per_pass: int | None = None) -> None:
+                 seeds: Sequence[int] = (0,)) -> None:
         self.config = cfg = config
         obs_index = np.asarray(obs_index)
         if obs_index.ndim != 2 or obs_index.min() < 0 or obs_index.max() >= state_dim:
@@ -73,7 +73,7 @@ class StackedMaddpg:
         mu = nets.init_flat(self.critic_layout, self.R, gens, shared).to(dev)
         self.theta = nets.Stack(self.actor_layout, theta)  # actor evaluation nets theta_n
         self.mu = nets.Stack(self.critic_layout, mu, split_first=self.state_dim)  # critic evaluation nets mu_n
-        self.set_runs_per_pass(runs_per_pass)
+        self.set_runs_per_pass()
         self.theta_target = theta.clone()  # theta'_n
         self.mu_target = mu.clone()  # mu'_n
         # fused Adam: measured fastest on 2 CPU threads (116 us vs 316 us foreach, 327 us for-loop)
@@ -96,10 +96,10 @@ class StackedMaddpg:
         the same whichever pass computes them (each run's rows are computed alone or stacked
         bit for bit: tests/test_learn_math.py::test_stacked_runs_equal_each_run_alone), and
         Adam, clipping and the target updates still treat all R runs in one op each."""
-        N = self.N
         self.passes = run_passes(self.R, self.device, runs_per_pass)
-        self._pass_stacks = [(self.theta.rows(r0 * N, r1 * N), self.mu.rows(r0 * N, r1 * N))
-                             for r0, r1 in self.passes]
+        self._pass_rows = [slice(r0 * self.N, r1 * self.N) for r0, r1 in self.passes]  # their networks' rows
+        self._pass_stacks = [(self.theta.rows(g.start, g.stop), self.mu.rows(g.start, g.stop))
+                             for g in self._pass_rows]
 
     # ---------------------------------------------------------------- acting and storing
     def act(self, obs: np.ndarray, noise_std: float = 0.0,
@@ -333,20 +333,26 @@ class StackedMaddpg:
         coef = (self.config.grad_clip / (grad.norm(dim=1) + 1e-6)).clamp_(max=1.0)
         grad.mul_(coef[:, None])
 
+    def _backward(self, theta: nets.Stack, mu: nets.Stack, x: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Losses [G'] of one pass, their gradients written into the pass's rows of theta and mu.
+
+        Agent n's losses depend only on row n of theta and mu, so one backward pass of the sum
+        gives every agent the gradient of its own losses (eqs 10-11)."""
+        critic_loss, actor_loss = self._losses(theta.layers, mu, x)
+        nets.backward(critic_loss.sum() + actor_loss.sum(), (theta, mu))
+        return critic_loss.detach(), actor_loss.detach()
+
     def _gradient_step(self) -> tuple[Tensor, Tensor, list[dict[str, Tensor]]]:
         """One gradient step of all runs; returns the losses [G] and each pass's prepared batch."""
-        cfg, N = self.config, self.N
+        cfg = self.config
         idx = self.buffer.sample_indices(self.keys, self.counters["samples"], cfg.batch_size)
         self.counters["samples"] += 1
         critic, actor, xs = [], [], []
-        for (r0, r1), (theta, mu) in zip(self.passes, self._pass_stacks, strict=True):
-            x = self._prepare(self.buffer.sample(idx[r0:r1], first_run=r0), slice(r0 * N, r1 * N))
-            critic_loss, actor_loss = self._losses(theta.layers, mu, x)
-            # Agent n's losses depend only on row n of theta and mu, so one backward pass of the
-            # sum gives every agent the gradient of its own losses (eqs 10-11), into its rows.
-            nets.backward(critic_loss.sum() + actor_loss.sum(), (theta, mu))
-            critic.append(critic_loss.detach())
-            actor.append(actor_loss.detach())
+        for (r0, r1), rows, (theta, mu) in zip(self.passes, self._pass_rows, self._pass_stacks, strict=True):
+            x = self._prepare(self.buffer.sample(idx[r0:r1], first_run=r0), rows)
+            critic_loss, actor_loss = self._backward(theta, mu, x)
+            critic.append(critic_loss)
+            actor.append(actor_loss)
             xs.append(x)
         if cfg.grad_clip > 0:
             self._clip_per_agent(self.theta.grad)
@@ -405,14 +411,11 @@ class StackedMaddpg:
         is taken as a cosine (divided by both norms) so the two losses count equally whatever
         their scales, and eta is a step in alpha units.
         """
-        N = self.N
         ts = nets.Stack(self.actor_layout, star_theta.clone())
         ms = nets.Stack(self.critic_layout, star_mu.clone(), split_first=self.state_dim)
         with torch.enable_grad():
-            for (r0, r1), x in zip(self.passes, xs, strict=True):
-                ts_p, ms_p = ts.rows(r0 * N, r1 * N), ms.rows(r0 * N, r1 * N)
-                critic_loss, actor_loss = self._losses(ts_p.layers, ms_p, x)
-                nets.backward(critic_loss.sum() + actor_loss.sum(), (ts_p, ms_p))
+            for g, x in zip(self._pass_rows, xs, strict=True):
+                self._backward(ts.rows(g.start, g.stop), ms.rows(g.start, g.stop), x)
 
         def cosine(d: Tensor, g: Tensor) -> Tensor:
             return (d * g).sum(1) / (d.norm(dim=1) * g.norm(dim=1) + 1e-12)
