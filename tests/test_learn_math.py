@@ -143,6 +143,25 @@ def test_actor_gradient_of_agent_n_flows_only_through_critic_n() -> None:
     assert all(g is None or not g.any() for g in grads)
 
 
+@pytest.mark.parametrize("encoding", ["raw", "ego"])
+@pytest.mark.parametrize("actor_reg", [1e-3, 0.0])
+def test_manual_gradients_equal_autograd(encoding: str, actor_reg: float) -> None:
+    # `_backward` takes the gradients by hand; autograd on `_losses` (the same forward) is the
+    # reference: every gradient of every network must be the same float32 bits, alone and stacked.
+    for seeds in ((0,), (0, 1, 2)):
+        learner = make(seeds=seeds, obs_encoding=encoding, actor_reg=actor_reg)
+        train(learner, 3)  # targets differ from eval nets, Adam has moved the weights
+        _, x = sample(learner)
+        critic, actor = learner._losses(learner.theta.layers, learner.mu, x)
+        want = torch.autograd.grad(critic.sum() + actor.sum(), learner.theta.leaves() + learner.mu.leaves())
+        got_critic, got_actor = learner._backward(learner.theta, learner.mu, x)
+        assert torch.equal(got_critic, critic.detach()) and torch.equal(got_actor, actor.detach())
+        got = learner.theta.grad_views + learner.mu.grad_views  # the leaves' order: w_0, b_0, w_1 ...
+        assert len(got) == len(want)
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            assert torch.equal(g, w), (seeds, i, float((g - w).abs().max()))
+
+
 def test_fedavg_equals_the_weighted_sum_by_hand() -> None:
     learner = make(seeds=(0, 5))
     train(learner, 2)

@@ -59,10 +59,13 @@ def ego_from_state(state: torch.Tensor, order: torch.Tensor, uav_order: torch.Te
     # [R, N, B, N], own first; index_select, not advanced indexing: 3% of a gradient step less at paper-45
     uav = pairs[..., :N].index_select(2, uav_order.reshape(-1)).view(R, B, N, N).transpose(1, 2)
     own = uav[..., :1]  # [R, N, B, 1]
-    sorted_users = pairs[..., N:].unsqueeze(1).expand(R, N, B, M).gather(3, order)  # [R, N, B, M]
     # the users first: M of each row's N + M pairs in one streaming pass bring `out` into the
-    # cache; writing the N UAV pairs first missed the cache once per row (1.2 ms, profiled)
-    torch.sub(sorted_users, own, out=out[..., N:])
+    # cache; writing the N UAV pairs first missed the cache once per row (1.2 ms, profiled).
+    # Gathered straight into `out`, then moved in place: no [R, N, B, M] temporary (10% less for
+    # one call alone; within the noise of a gradient step)
+    users = out[..., N:]
+    torch.gather(pairs[..., N:].unsqueeze(1).expand(R, N, B, M), 3, order, out=users)  # [R, N, B, M]
+    users.sub_(own)
     out[..., :1] = own
     torch.sub(uav[..., 1:], own, out=out[..., 1:N])
     return torch.view_as_real(out).view(R * N, B, S)

@@ -301,18 +301,22 @@ class StackedMaddpg:
                 "joint_action": self._joint(batch.action),
                 "own_action": self._per_agent(batch.action), "y": y}
 
-    def _losses(self, theta: nets.Layers, mu: nets.Stack, x: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """Critic loss (eq 10) and actor loss (eq 11) per agent [G'], from the same parameters
-        (the G' = R' * N networks of `theta` and `mu`, the rows `x` was prepared for)."""
+    def _forward(self, theta: nets.Layers, mu: nets.Stack, x: dict[str, Tensor]
+                 ) -> tuple[Tensor, Tensor, dict[str, Any]]:
+        """Critic loss (eq 10) and actor loss (eq 11) per agent [G'] from the same parameters
+        (the G' = R' * N networks of `theta` and `mu`, the rows `x` was prepared for), and the
+        activations their gradients need (`_backward`)."""
         N = self.N
-        pre = self._critic_pre(mu, x["state"], x["joint_action"])  # Q_n(s, a_1..a_N), buffer actions
         layers, _, w0a = self._split(mu)
-        critic_loss = (x["y"] - self._critic_tail(layers, pre)).pow(2).mean(1)  # eq 10
+        pre = self._critic_pre(mu, x["state"], x["joint_action"])  # Q_n(s, a_1..a_N), buffer actions
+        q, critic_in = nets.forward_keep(layers[1:], torch.relu(pre))
+        d = x["y"] - q.squeeze(-1)
+        critic_loss = d.pow(2).mean(1)  # eq 10
         # eq 11: Q_n(s, a_1..a_N) with a_n = pi_n(o_n) and a_j (j != n) from the buffer
         # (openai/maddpg). Swapping a_n in the joint action only changes the first layer by
         # (pi_n - a_n) @ w_0[rows of a_n], so that is all that is recomputed; the critic is
         # detached (the actor loss never moves mu), and row n uses critic n only.
-        h = nets.forward(theta, x["obs"], bias="after")  # [G', B, 2] pre-tanh actor output
+        h, actor_in = nets.forward_keep(theta, x["obs"])  # h [G', B, 2]: pre-tanh actor output
         pi = torch.tanh(h)
         if self.ego:  # own-first joint action: a_n is rows 0-1 for every agent
             w_own = w0a.detach()[:, :2]
@@ -322,10 +326,18 @@ class StackedMaddpg:
         # in place on pre's memory (relu(pre) above has its own result, and nothing saved pre):
         # the same sums as a new tensor, one [G', B, H] copy fewer
         pre_pi = pre.detach().baddbmm_(pi - x["own_action"], w_own)
-        frozen = [(w.detach(), b.detach()) for w, b in layers]
-        actor_loss = -self._critic_tail(frozen, pre_pi).mean(1)
+        frozen = [(w.detach(), b.detach()) for w, b in layers[1:]]
+        q_pi, pi_in = nets.forward_keep(frozen, torch.relu_(pre_pi))
+        actor_loss = -q_pi.squeeze(-1).mean(1)
         if self.config.actor_reg > 0:  # keeps tanh out of saturation, as openai/maddpg's p_reg does
             actor_loss = actor_loss + self.config.actor_reg * h.pow(2).mean((1, 2))
+        saved = {"d": d, "critic_in": critic_in, "actor_in": actor_in, "h": h, "pi": pi, "w_own": w_own,
+                 "frozen": frozen, "pi_in": pi_in}
+        return critic_loss, actor_loss, saved
+
+    def _losses(self, theta: nets.Layers, mu: nets.Stack, x: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The losses of `_forward` alone, differentiable by autograd: the reference for `_backward`."""
+        critic_loss, actor_loss, _ = self._forward(theta, mu, x)
         return critic_loss, actor_loss
 
     def _clip_per_agent(self, grad: Tensor) -> None:
@@ -333,14 +345,40 @@ class StackedMaddpg:
         coef = (self.config.grad_clip / (grad.norm(dim=1) + 1e-6)).clamp_(max=1.0)
         grad.mul_(coef[:, None])
 
+    @torch.no_grad()
     def _backward(self, theta: nets.Stack, mu: nets.Stack, x: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Losses [G'] of one pass, their gradients written into the pass's rows of theta and mu.
 
-        Agent n's losses depend only on row n of theta and mu, so one backward pass of the sum
-        gives every agent the gradient of its own losses (eqs 10-11)."""
-        critic_loss, actor_loss = self._losses(theta.layers, mu, x)
-        nets.backward(critic_loss.sum() + actor_loss.sum(), (theta, mu))
-        return critic_loss.detach(), actor_loss.detach()
+        Agent n's losses depend only on row n of theta and mu, so the gradient of the sum of all
+        losses gives every agent the gradient of its own (eqs 10-11). It is taken by hand, with
+        the ops autograd's backward of `_losses` runs, in its order where the order changes a
+        rounding, so the gradients are autograd's bit for bit
+        (tests/test_learn_math.py::test_manual_gradients_equal_autograd); what it saves is the
+        autograd graph, the copies of each gradient into the flat `grad`, and the backward
+        products autograd would take for nothing (dL/dx of a first layer).
+        """
+        critic_loss, actor_loss, s = self._forward(theta.layers, mu, x)
+        B = s["d"].shape[1]
+        inv_b = torch.ones((), device=self.device).div_(B)  # MeanBackward's 1 / B, in float32
+        # critic: d/dq of mean_b (y - q)^2 = -(1 / B) * (2 (y - q)) (Mean-, Pow-, SubBackward),
+        # contiguous as autograd's: y's strides (a transposed reward) would change the bias sum's order
+        g_q = (inv_b * (2.0 * s["d"])).neg_().contiguous().unsqueeze(-1)
+        views = mu.grad_views  # [w_0 state rows, w_0 action rows, b_0, w_1, b_1, ...]
+        g = nets.backward_keep(mu.layers[1:], s["critic_in"], g_q, views[3:])
+        g_pre = torch.ops.aten.threshold_backward(g, s["critic_in"][0], 0)
+        nets.weight_grad(x["state"], g_pre, views[0])
+        nets.weight_grad(x["joint_action"], g_pre, views[1])
+        torch.sum(g_pre, 1, keepdim=True, out=views[2])
+        # actor: d/dq_pi of -mean_b q_pi = -(1 / B), through the frozen critic to pi, then tanh
+        g_q_pi = torch.empty_like(g_q).copy_(-inv_b)
+        g = nets.backward_keep(s["frozen"], s["pi_in"], g_q_pi)
+        g = torch.ops.aten.threshold_backward(g, s["pi_in"][0], 0)
+        g_h = torch.ops.aten.tanh_backward(g.bmm(s["w_own"].transpose(1, 2)), s["pi"])
+        if self.config.actor_reg > 0:  # d/dh of reg * mean(h^2) = (reg / 2B) * 2h (Mul-, Mean-, PowBackward)
+            reg = torch.full((), self.config.actor_reg, device=self.device).div_(2 * B)
+            g_h = g_h + reg * (2.0 * s["h"])
+        nets.backward_keep(theta.layers, s["actor_in"], g_h, theta.grad_views, input_grad=False)
+        return critic_loss, actor_loss
 
     def _gradient_step(self) -> tuple[Tensor, Tensor, list[dict[str, Tensor]]]:
         """One gradient step of all runs; returns the losses [G] and each pass's prepared batch."""
@@ -413,9 +451,8 @@ class StackedMaddpg:
         """
         ts = nets.Stack(self.actor_layout, star_theta.clone())
         ms = nets.Stack(self.critic_layout, star_mu.clone(), split_first=self.state_dim)
-        with torch.enable_grad():
-            for g, x in zip(self._pass_rows, xs, strict=True):
-                self._backward(ts.rows(g.start, g.stop), ms.rows(g.start, g.stop), x)
+        for g, x in zip(self._pass_rows, xs, strict=True):
+            self._backward(ts.rows(g.start, g.stop), ms.rows(g.start, g.stop), x)
 
         def cosine(d: Tensor, g: Tensor) -> Tensor:
             return (d * g).sum(1) / (d.norm(dim=1) * g.norm(dim=1) + 1e-12)

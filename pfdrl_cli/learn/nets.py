@@ -75,17 +75,18 @@ class Stack:
             grad = torch.zeros_like(flat)
             flat.grad = grad
         self.grad = grad
+        # [w_0, b_0, w_1, b_1, ...] views into `grad` (the critic's w_0 as its state and action rows)
         self.layers: Layers = [(w.requires_grad_(True), b.requires_grad_(True))
                                for w, b in views(flat.detach(), layout)]
-        self._grad_views = [t for wb in views(self.grad, layout) for t in wb]
+        self.grad_views = [t for wb in views(self.grad, layout) for t in wb]
         # w_0[:k] and w_0[k:] (the critic's state and action rows) as leaves of their own, so
         # autograd never slices w_0 (they are contiguous pieces of the same row).
         self.split: tuple[torch.Tensor, torch.Tensor] | None = None
         if split_first is not None:
             k, w0 = split_first, self.layers[0][0]
             self.split = (w0.detach()[:, :k].requires_grad_(True), w0.detach()[:, k:].requires_grad_(True))
-            gw0 = self._grad_views[0]
-            self._grad_views[0:1] = [gw0[:, :k], gw0[:, k:]]
+            gw0 = self.grad_views[0]
+            self.grad_views[0:1] = [gw0[:, :k], gw0[:, k:]]
 
     def rows(self, start: int, stop: int) -> Stack:
         """Networks start:stop as a Stack of their own whose leaves and `grad` alias this one's
@@ -96,15 +97,6 @@ class Stack:
     def leaves(self) -> list[torch.Tensor]:
         first = list(self.split) if self.split is not None else [self.layers[0][0]]
         return first + [t for wb in self.layers for t in wb][1:]
-
-
-def backward(loss: torch.Tensor, stacks: Sequence[Stack]) -> None:
-    """Gradients of `loss` into each stack's flat `grad` (overwritten, not accumulated)."""
-    leaves = [t for st in stacks for t in st.leaves()]
-    grads = torch.autograd.grad(loss, leaves)
-    dst = [g for st in stacks for g in st._grad_views]
-    for d, g in zip(dst, grads, strict=True):
-        d.copy_(g)
 
 
 def init_flat(layout: Layout, runs: int, generators: Sequence[torch.Generator], shared: bool = False) -> torch.Tensor:
@@ -152,3 +144,53 @@ def forward(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor
         h = torch.relu_(affine(h, w, b, bias))  # in place: the product's backward needs its inputs only
     w, b = layers[-1]
     return affine(h, w, b, bias)
+
+
+def forward_keep(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor
+                 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """`forward(layers, x, bias="after")` that also returns each layer's input [x, h_1, ...]
+    (h_i = the ReLU output of layer i - 1), what `backward_keep` needs."""
+    inputs = [x]
+    for w, b in layers[:-1]:
+        inputs.append(torch.relu_(affine(inputs[-1], w, b, "after")))
+    w, b = layers[-1]
+    return affine(inputs[-1], w, b, "after"), inputs
+
+
+def backward_keep(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], inputs: Sequence[torch.Tensor],
+                  grad_out: torch.Tensor, grad_views: Sequence[torch.Tensor] | None = None,
+                  input_grad: bool = True) -> torch.Tensor | None:
+    """By hand, the backward pass of `forward_keep` for dL/d(output) `grad_out`: dL/dw_i and
+    dL/db_i into `grad_views` ([w_0, b_0, w_1, ...] of `layers`, overwritten; None for frozen
+    layers), and dL/dx returned (None without `input_grad`).
+
+    The ops are those autograd runs for bmm(h, w).add_(b) and relu_ (derivatives.yaml):
+    dL/dw = h^T @ g, dL/db = g summed over the batch rows (sum_to), dL/dh = g @ w^T, then
+    threshold_backward(g, relu's output, 0), so the results are autograd's bit for bit
+    (tests/test_learn_math.py::test_manual_gradients_equal_autograd).
+    """
+    g = grad_out
+    for i in reversed(range(len(layers))):
+        w, _ = layers[i]
+        if grad_views is not None:
+            weight_grad(inputs[i], g, grad_views[2 * i])
+            torch.sum(g, 1, keepdim=True, out=grad_views[2 * i + 1])
+        if i == 0 and not input_grad:
+            return None
+        g = g.bmm(w.transpose(1, 2))
+        if i > 0:
+            g = torch.ops.aten.threshold_backward(g, inputs[i], 0)
+    return g
+
+
+def weight_grad(x: torch.Tensor, g: torch.Tensor, out: torch.Tensor) -> None:
+    """out [G, in, out] (a strided view into a flat gradient) = x^T @ g, for x [G, B, in], g [G, B, out].
+
+    Written straight into `out` (bmm takes a strided output: no copy, 160 us less per [20, 98, 64]
+    product at paper-45) except for a single output column: there bmm's result depends on the
+    output's strides (a matrix-vector path; measured on this MKL build), so it is computed
+    contiguous and copied, as autograd's gradient is."""
+    if out.shape[-1] == 1:
+        out.copy_(torch.bmm(x.transpose(1, 2), g))
+    else:
+        torch.bmm(x.transpose(1, 2), g, out=out)
