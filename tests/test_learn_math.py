@@ -143,13 +143,14 @@ def test_actor_gradient_of_agent_n_flows_only_through_critic_n() -> None:
     assert all(g is None or not g.any() for g in grads)
 
 
-@pytest.mark.parametrize("encoding", ["raw", "ego"])
-@pytest.mark.parametrize("actor_reg", [1e-3, 0.0])
-def test_manual_gradients_equal_autograd(encoding: str, actor_reg: float) -> None:
+@pytest.mark.parametrize(("encoding", "actor_reg", "hidden"),
+                         [("raw", 1e-3, (16, 16)), ("ego", 1e-3, (16, 16)), ("ego", 0.0, (16, 16)),
+                          ("raw", 0.0, (8,)), ("ego", 1e-3, (8, 6, 4))])
+def test_manual_gradients_equal_autograd(encoding: str, actor_reg: float, hidden: tuple[int, ...]) -> None:
     # `_backward` takes the gradients by hand; autograd on `_losses` (the same forward) is the
     # reference: every gradient of every network must be the same float32 bits, alone and stacked.
     for seeds in ((0,), (0, 1, 2)):
-        learner = make(seeds=seeds, obs_encoding=encoding, actor_reg=actor_reg)
+        learner = make(seeds=seeds, obs_encoding=encoding, actor_reg=actor_reg, hidden=hidden)
         train(learner, 3)  # targets differ from eval nets, Adam has moved the weights
         _, x = sample(learner)
         critic, actor = learner._losses(learner.theta.layers, learner.mu, x)

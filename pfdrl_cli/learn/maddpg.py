@@ -369,10 +369,16 @@ class StackedMaddpg:
         nets.weight_grad(x["state"], g_pre, views[0])
         nets.weight_grad(x["joint_action"], g_pre, views[1])
         torch.sum(g_pre, 1, keepdim=True, out=views[2])
-        # actor: d/dq_pi of -mean_b q_pi = -(1 / B), through the frozen critic to pi, then tanh
-        g_q_pi = torch.empty_like(g_q).copy_(-inv_b)
-        g = nets.backward_keep(s["frozen"], s["pi_in"], g_q_pi)
-        g = torch.ops.aten.threshold_backward(g, s["pi_in"][0], 0)
+        # actor: d/dq_pi of -mean_b q_pi = -(1 / B) in every row, so the gradient at the critic's
+        # last hidden layer is the row -(1 / B) w_last^T broadcast over the batch (autograd's
+        # [G', B, 1] @ [G', 1, H] product has one multiplication per element: the same bits,
+        # without writing [G', B, H]); then through the rest of the frozen critic to pi, and tanh
+        thr = torch.ops.aten.threshold_backward
+        frozen, pi_in = s["frozen"], s["pi_in"]
+        g = (-inv_b * frozen[-1][0].transpose(1, 2)).expand_as(pi_in[-1])  # dL/d(last hidden output)
+        if len(frozen) > 1:
+            g = nets.backward_keep(frozen[:-1], pi_in[:-1], thr(g, pi_in[-1], 0))
+        g = thr(g, pi_in[0], 0)
         g_h = torch.ops.aten.tanh_backward(g.bmm(s["w_own"].transpose(1, 2)), s["pi"])
         if self.config.actor_reg > 0:  # d/dh of reg * mean(h^2) = (reg / 2B) * 2h (Mul-, Mean-, PowBackward)
             reg = torch.full((), self.config.actor_reg, device=self.device).div_(2 * B)
