@@ -365,7 +365,7 @@ class StackedMaddpg:
         g_q = (inv_b * (2.0 * s["d"])).neg_().contiguous().unsqueeze(-1)
         views = mu.grad_views  # [w_0 state rows, w_0 action rows, b_0, w_1, b_1, ...]
         g = nets.backward_keep(mu.layers[1:], s["critic_in"], g_q, views[3:])
-        g_pre = torch.ops.aten.threshold_backward(g, s["critic_in"][0], 0)
+        g_pre = nets.relu_backward_(g, s["critic_in"][0])
         nets.weight_grad(x["state"], g_pre, views[0])
         nets.weight_grad(x["joint_action"], g_pre, views[1])
         torch.sum(g_pre, 1, keepdim=True, out=views[2])
@@ -378,7 +378,9 @@ class StackedMaddpg:
         g = (-inv_b * frozen[-1][0].transpose(1, 2)).expand_as(pi_in[-1])  # dL/d(last hidden output)
         if len(frozen) > 1:
             g = nets.backward_keep(frozen[:-1], pi_in[:-1], thr(g, pi_in[-1], 0))
-        g = thr(g, pi_in[0], 0)
+            nets.relu_backward_(g, pi_in[0])
+        else:
+            g = thr(g, pi_in[0], 0)
         g_h = torch.ops.aten.tanh_backward(g.bmm(s["w_own"].transpose(1, 2)), s["pi"])
         if self.config.actor_reg > 0:  # d/dh of reg * mean(h^2) = (reg / 2B) * 2h (Mul-, Mean-, PowBackward)
             reg = torch.full((), self.config.actor_reg, device=self.device).div_(2 * B)
