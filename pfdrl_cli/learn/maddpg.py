@@ -289,7 +289,8 @@ class StackedMaddpg:
             joint_next = self._joint(a_next.view(R, N, B, 2).transpose(1, 2))
             mu_t = nets.views(self.mu_target[rows], self.critic_layout)
             state_next = obs_next if self.ego else self._expand(batch.next_state)
-            q_next = self._critic_tail(mu_t, self._critic_pre(mu_t, state_next, joint_next))
+            pre_next = self._critic_pre(mu_t, state_next, joint_next)
+            q_next = nets.forward(mu_t[1:], torch.relu_(pre_next), bias="after").squeeze(-1)  # in place: no graph
             reward = batch.reward.transpose(1, 2).reshape(R * N, B)
             not_done = 1.0 - self._expand(batch.terminated)
             if cfg.n_step == 1:
