@@ -8,8 +8,9 @@ Shapes (R runs trained as one batched learner, N agents, G = R * N stacked netwo
 Federated aggregation never crosses runs: rows are reshaped to [R, N, P] and averaged over N.
 
 One gradient step (`_gradient_step`) reads top to bottom: sample -> eq 9 targets -> eq 10
-critic loss and eq 11 actor loss from the same pre-update parameters -> one backward pass
-(per pass of a few runs, `run_passes`) -> per-agent clip -> Adam. The algorithm changes only
+critic loss and eq 11 actor loss from the same pre-update parameters -> one backward pass,
+written by hand with autograd's ops and bits (per pass of a few runs, `run_passes`) ->
+per-agent clip -> Adam. The algorithm changes only
 `_targets_and_aggregation` (eqs 12-18).
 Equations refer to the paper (docs/learners.md maps each to its line here).
 """

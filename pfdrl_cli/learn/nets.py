@@ -6,6 +6,9 @@ nn.Linear.weight) and b_i [G, 1, out_i] into each row. Forward passes are `torch
 the G axis with the bias added by `affine` (strided batches are free for bmm), so there is no
 Python loop over agents or runs;
 Adam, per-agent clipping, aggregation, mixing and soft updates are single row-wise ops on `flat`.
+`forward_keep` / `backward_keep` are the training pass: the forward keeps each layer's input and
+the backward, written by hand with autograd's ops (same bits), writes dL/dw and dL/db straight
+into the rows of the flat gradient.
 """
 
 from __future__ import annotations
