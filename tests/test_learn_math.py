@@ -11,7 +11,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from pfdrl_cli.errors import DataError
-from pfdrl_cli.learn import LearnerConfig, StackedMaddpg, greedy_policy
+from pfdrl_cli.learn import LearnerConfig, StackedMaddpg, greedy_policy, nets
 from pfdrl_cli.learn.buffer import Batch
 from pfdrl_cli.learn.maddpg import run_passes
 from pfdrl_cli.sim import physics
@@ -143,24 +143,53 @@ def test_actor_gradient_of_agent_n_flows_only_through_critic_n() -> None:
     assert all(g is None or not g.any() for g in grads)
 
 
-@pytest.mark.parametrize(("encoding", "actor_reg", "hidden"),
-                         [("raw", 1e-3, (16, 16)), ("ego", 1e-3, (16, 16)), ("ego", 0.0, (16, 16)),
-                          ("raw", 0.0, (8,)), ("ego", 1e-3, (8, 6, 4))])
-def test_manual_gradients_equal_autograd(encoding: str, actor_reg: float, hidden: tuple[int, ...]) -> None:
+def assert_manual_gradients_equal_autograd(learner: StackedMaddpg, theta: nets.Stack, mu: nets.Stack,
+                                           x: dict[str, torch.Tensor]) -> None:
+    critic, actor = learner._losses(theta.layers, mu, x)
+    want = torch.autograd.grad(critic.sum() + actor.sum(), theta.leaves() + mu.leaves())
+    theta.grad.fill_(float("nan"))  # a gradient `_backward` fails to write cannot pass
+    mu.grad.fill_(float("nan"))
+    got_critic, got_actor = learner._backward(theta, mu, x)
+    assert torch.equal(got_critic, critic.detach()) and torch.equal(got_actor, actor.detach())
+    got = theta.grad_views + mu.grad_views  # the leaves' order: w_0 (critic: state, action rows), b_0, w_1 ...
+    assert len(got) == len(want)
+    for i, (g, w) in enumerate(zip(got, want, strict=True)):
+        assert torch.equal(g, w), (i, float((g - w).abs().max()))
+
+
+@pytest.mark.parametrize("kw", [{"obs_encoding": "raw"}, {"obs_encoding": "ego"},
+                                {"obs_encoding": "ego", "actor_reg": 0.0}, {"obs_encoding": "raw", "hidden": (8,)},
+                                {"obs_encoding": "ego", "hidden": (8, 6, 4)}, {"obs_encoding": "ego", "hidden": (1, 4)},
+                                {"obs_encoding": "raw", "n_step": 3}])
+def test_manual_gradients_equal_autograd(kw: dict[str, object]) -> None:
     # `_backward` takes the gradients by hand; autograd on `_losses` (the same forward) is the
     # reference: every gradient of every network must be the same float32 bits, alone and stacked.
     for seeds in ((0,), (0, 1, 2)):
-        learner = make(seeds=seeds, obs_encoding=encoding, actor_reg=actor_reg, hidden=hidden)
+        learner = make(seeds=seeds, fill=0, **kw)
+        R, rng = len(seeds), np.random.default_rng(7)
+        # stored straight into the buffer (observe would hold n-step transitions back), with
+        # k-step horizons of 1-3 slots
+        learner.buffer.add(rng.uniform(-1, 1, (R, 300, S)), rng.uniform(-1, 1, (R, 300, N, 2)),
+                           rng.normal(size=(R, 300, N)), rng.uniform(-1, 1, (R, 300, S)),
+                           rng.uniform(size=(R, 300)) < 0.1, rng.integers(1, 4, (R, 300)).astype(np.float32))
         train(learner, 3)  # targets differ from eval nets, Adam has moved the weights
         _, x = sample(learner)
-        critic, actor = learner._losses(learner.theta.layers, learner.mu, x)
-        want = torch.autograd.grad(critic.sum() + actor.sum(), learner.theta.leaves() + learner.mu.leaves())
-        got_critic, got_actor = learner._backward(learner.theta, learner.mu, x)
-        assert torch.equal(got_critic, critic.detach()) and torch.equal(got_actor, actor.detach())
-        got = learner.theta.grad_views + learner.mu.grad_views  # the leaves' order: w_0, b_0, w_1 ...
-        assert len(got) == len(want)
-        for i, (g, w) in enumerate(zip(got, want, strict=True)):
-            assert torch.equal(g, w), (seeds, i, float((g - w).abs().max()))
+        assert_manual_gradients_equal_autograd(learner, learner.theta, learner.mu, x)
+
+
+def test_manual_gradients_equal_autograd_in_passes_and_on_other_parameters() -> None:
+    learner = make(seeds=(0, 1, 2), algo="apf-maddpg", obs_encoding="ego")
+    train(learner, 3)
+    idx = learner.buffer.sample_indices(learner.keys, 0, 16)
+    # passes of one run: Stacks of some rows, whose grads alias those rows of the whole family
+    learner.set_runs_per_pass(1)
+    for (r0, r1), rows, (theta, mu) in zip(learner.passes, learner._pass_rows, learner._pass_stacks, strict=True):
+        x = learner._prepare(learner.buffer.sample(idx[r0:r1], first_run=r0), rows)
+        assert_manual_gradients_equal_autograd(learner, theta, mu, x)
+    # APF-MADDPG's alpha step: the same pass on Stacks of other parameters (theta*, mu*)
+    theta = nets.Stack(learner.actor_layout, learner.theta.flat.detach() * 0.9)
+    mu = nets.Stack(learner.critic_layout, learner.mu.flat.detach() * 1.1, split_first=learner.state_dim)
+    assert_manual_gradients_equal_autograd(learner, theta, mu, learner._prepare(learner.buffer.sample(idx)))
 
 
 def test_fedavg_equals_the_weighted_sum_by_hand() -> None:

@@ -354,14 +354,14 @@ class StackedMaddpg:
         Agent n's losses depend only on row n of theta and mu, so the gradient of the sum of all
         losses gives every agent the gradient of its own (eqs 10-11). It is taken by hand, with
         the ops autograd's backward of `_losses` runs, in its order where the order changes a
-        rounding, so the gradients are autograd's bit for bit
-        (tests/test_learn_math.py::test_manual_gradients_equal_autograd); what it saves is the
-        autograd graph, the copies of each gradient into the flat `grad`, and the backward
-        products autograd would take for nothing (dL/dx of a first layer).
+        rounding, so on this CPU build the gradients are autograd's bit for bit
+        (tests/test_learn_math.py::test_manual_gradients_equal_autograd). What it saves: the
+        autograd graph, the copy of each gradient into the flat `grad`, a [G', B, H] product in
+        the actor loss's path, and a write to new memory per ReLU backward (docs/learners.md).
         """
         critic_loss, actor_loss, s = self._forward(theta.layers, mu, x)
         B = s["d"].shape[1]
-        inv_b = torch.ones((), device=self.device).div_(B)  # MeanBackward's 1 / B, in float32
+        inv_b = torch.ones((), dtype=s["d"].dtype, device=self.device).div_(B)  # MeanBackward's 1 / B
         # critic: d/dq of mean_b (y - q)^2 = -(1 / B) * (2 (y - q)) (Mean-, Pow-, SubBackward),
         # contiguous as autograd's: y's strides (a transposed reward) would change the bias sum's order
         g_q = (inv_b * (2.0 * s["d"])).neg_().contiguous().unsqueeze(-1)
@@ -385,7 +385,7 @@ class StackedMaddpg:
             g = thr(g, pi_in[0], 0)
         g_h = torch.ops.aten.tanh_backward(g.bmm(s["w_own"].transpose(1, 2)), s["pi"])
         if self.config.actor_reg > 0:  # d/dh of reg * mean(h^2) = (reg / 2B) * 2h (Mul-, Mean-, PowBackward)
-            reg = torch.full((), self.config.actor_reg, device=self.device).div_(2 * B)
+            reg = torch.full((), self.config.actor_reg, dtype=s["h"].dtype, device=self.device).div_(2 * B)
             g_h = g_h + reg * (2.0 * s["h"])
         nets.backward_keep(theta.layers, s["actor_in"], g_h, theta.grad_views, input_grad=False)
         return critic_loss, actor_loss

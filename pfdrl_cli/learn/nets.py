@@ -7,7 +7,7 @@ the G axis with the bias added by `affine` (strided batches are free for bmm), s
 Python loop over agents or runs;
 Adam, per-agent clipping, aggregation, mixing and soft updates are single row-wise ops on `flat`.
 `forward_keep` / `backward_keep` are the training pass: the forward keeps each layer's input and
-the backward, written by hand with autograd's ops (same bits), writes dL/dw and dL/db straight
+the backward, written by hand with autograd's ops (same bits on the CPU), writes dL/dw and dL/db straight
 into the rows of the flat gradient.
 """
 
@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import Literal, overload
 
 import torch
 
@@ -160,6 +160,14 @@ def forward_keep(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], x: torch.T
     return affine(inputs[-1], w, b, "after"), inputs
 
 
+@overload
+def backward_keep(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], inputs: Sequence[torch.Tensor],
+                  grad_out: torch.Tensor, grad_views: Sequence[torch.Tensor] | None = None,
+                  input_grad: Literal[True] = True) -> torch.Tensor: ...
+@overload
+def backward_keep(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], inputs: Sequence[torch.Tensor],
+                  grad_out: torch.Tensor, grad_views: Sequence[torch.Tensor] | None = None, *,
+                  input_grad: Literal[False]) -> None: ...
 def backward_keep(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], inputs: Sequence[torch.Tensor],
                   grad_out: torch.Tensor, grad_views: Sequence[torch.Tensor] | None = None,
                   input_grad: bool = True) -> torch.Tensor | None:
@@ -169,8 +177,8 @@ def backward_keep(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], inputs: S
 
     The ops are those autograd runs for bmm(h, w).add_(b) and relu_ (derivatives.yaml):
     dL/dw = h^T @ g, dL/db = g summed over the batch rows (sum_to), dL/dh = g @ w^T, then
-    threshold_backward(g, relu's output, 0), so the results are autograd's bit for bit
-    (tests/test_learn_math.py::test_manual_gradients_equal_autograd).
+    threshold_backward(g, relu's output, 0), so on this CPU build the results are autograd's
+    bit for bit (tests/test_learn_math.py::test_manual_gradients_equal_autograd).
     """
     g = grad_out
     for i in reversed(range(len(layers))):
