@@ -173,7 +173,9 @@ def backward_keep(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], inputs: S
                   input_grad: bool = True) -> torch.Tensor | None:
     """By hand, the backward pass of `forward_keep` for dL/d(output) `grad_out`: dL/dw_i and
     dL/db_i into `grad_views` ([w_0, b_0, w_1, ...] of `layers`, overwritten; None for frozen
-    layers), and dL/dx returned (None without `input_grad`).
+    layers), and dL/dx returned (None without `input_grad`). It consumes `inputs[1:]`: once a
+    layer's input has served its last read, its memory takes the next gradient (0.6 ms less per
+    R = 10 gradient step at paper-45, two A/B runs of 12 blocks).
 
     The ops are those autograd runs for bmm(h, w).add_(b) and relu_ (derivatives.yaml):
     dL/dw = h^T @ g, dL/db = g summed over the batch rows (sum_to), dL/dh = g @ w^T, then
@@ -188,7 +190,13 @@ def backward_keep(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], inputs: S
             torch.sum(g, 1, keepdim=True, out=grad_views[2 * i + 1])
         if i == 0 and not input_grad:
             return None
-        g = g.bmm(w.transpose(1, 2))
+        # dL/dh_i into the memory of h_(i+1), read for the last time just above (the same bits:
+        # a contiguous output of the same shape), when the sizes agree: warm memory, not new
+        dead = inputs[i + 1] if i + 1 < len(inputs) else None
+        if dead is not None and dead.shape == (*g.shape[:2], w.shape[1]):
+            g = torch.bmm(g, w.transpose(1, 2), out=dead)
+        else:
+            g = g.bmm(w.transpose(1, 2))
         if i > 0:
             relu_backward_(g, inputs[i])
     return g
