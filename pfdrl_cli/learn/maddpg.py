@@ -10,8 +10,7 @@ Federated aggregation never crosses runs: rows are reshaped to [R, N, P] and ave
 One gradient step (`_gradient_step`) reads top to bottom: sample -> eq 9 targets -> eq 10
 critic loss and eq 11 actor loss from the same pre-update parameters -> one backward pass,
 written by hand with autograd's ops and bits (per pass of a few runs, `run_passes`) ->
-per-agent clip -> Adam. The algorithm changes only
-`_targets_and_aggregation` (eqs 12-18).
+per-agent clip -> Adam. The algorithm changes only `_targets_and_aggregation` (eqs 12-18).
 Equations refer to the paper (docs/learners.md maps each to its line here).
 """
 
@@ -290,8 +289,7 @@ class StackedMaddpg:
             joint_next = self._joint(a_next.view(R, N, B, 2).transpose(1, 2))
             mu_t = nets.views(self.mu_target[rows], self.critic_layout)
             state_next = obs_next if self.ego else self._expand(batch.next_state)
-            pre_next = self._critic_pre(mu_t, state_next, joint_next)
-            q_next = nets.forward(mu_t[1:], torch.relu_(pre_next), bias="after").squeeze(-1)  # in place: no graph
+            q_next = self._critic_tail(mu_t, self._critic_pre(mu_t, state_next, joint_next))
             reward = batch.reward.transpose(1, 2).reshape(R * N, B)
             not_done = 1.0 - self._expand(batch.terminated)
             if cfg.n_step == 1:
@@ -375,14 +373,11 @@ class StackedMaddpg:
         # last hidden layer is the row -(1 / B) w_last^T broadcast over the batch (autograd's
         # [G', B, 1] @ [G', 1, H] product has one multiplication per element: the same bits,
         # without writing [G', B, H]); then through the rest of the frozen critic to pi, and tanh
-        thr = torch.ops.aten.threshold_backward
         frozen, pi_in = s["frozen"], s["pi_in"]
         g = (-inv_b * frozen[-1][0].transpose(1, 2)).expand_as(pi_in[-1])  # dL/d(last hidden output)
+        g = torch.ops.aten.threshold_backward(g, pi_in[-1], 0)  # out of place: g is a broadcast view
         if len(frozen) > 1:
-            g = nets.backward_keep(frozen[:-1], pi_in[:-1], thr(g, pi_in[-1], 0))
-            nets.relu_backward_(g, pi_in[0])
-        else:
-            g = thr(g, pi_in[0], 0)
+            g = nets.relu_backward_(nets.backward_keep(frozen[:-1], pi_in[:-1], g), pi_in[0])
         g_h = torch.ops.aten.tanh_backward(g.bmm(s["w_own"].transpose(1, 2)), s["pi"])
         if self.config.actor_reg > 0:  # d/dh of reg * mean(h^2) = (reg / 2B) * 2h (Mul-, Mean-, PowBackward)
             reg = torch.full((), self.config.actor_reg, dtype=s["h"].dtype, device=self.device).div_(2 * B)

@@ -78,9 +78,9 @@ class Stack:
             grad = torch.zeros_like(flat)
             flat.grad = grad
         self.grad = grad
-        # [w_0, b_0, w_1, b_1, ...] views into `grad` (the critic's w_0 as its state and action rows)
         self.layers: Layers = [(w.requires_grad_(True), b.requires_grad_(True))
                                for w, b in views(flat.detach(), layout)]
+        # [w_0, b_0, w_1, b_1, ...] views into `grad` (the critic's w_0 as its state and action rows)
         self.grad_views = [t for wb in views(self.grad, layout) for t in wb]
         # w_0[:k] and w_0[k:] (the critic's state and action rows) as leaves of their own, so
         # autograd never slices w_0 (they are contiguous pieces of the same row).
@@ -142,22 +142,18 @@ def affine(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, bias: Bias = "into
 def forward(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor,
             bias: Bias = "into") -> torch.Tensor:
     """ReLU MLP on x [G, B, in] -> [G, B, out] (no output activation); `bias` as in `affine`."""
-    h = x
-    for w, b in layers[:-1]:
-        h = torch.relu_(affine(h, w, b, bias))  # in place: the product's backward needs its inputs only
-    w, b = layers[-1]
-    return affine(h, w, b, bias)
+    return forward_keep(layers, x, bias)[0]
 
 
-def forward_keep(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor
-                 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """`forward(layers, x, bias="after")` that also returns each layer's input [x, h_1, ...]
-    (h_i = the ReLU output of layer i - 1), what `backward_keep` needs."""
+def forward_keep(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor,
+                 bias: Bias = "after") -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """`forward` that also returns each layer's input [x, h_1, ...] (h_i = the ReLU output of
+    layer i - 1), what `backward_keep` needs."""
     inputs = [x]
-    for w, b in layers[:-1]:
-        inputs.append(torch.relu_(affine(inputs[-1], w, b, "after")))
+    for w, b in layers[:-1]:  # ReLU in place: the product's backward needs its inputs only
+        inputs.append(torch.relu_(affine(inputs[-1], w, b, bias)))
     w, b = layers[-1]
-    return affine(inputs[-1], w, b, "after"), inputs
+    return affine(inputs[-1], w, b, bias), inputs
 
 
 @overload
