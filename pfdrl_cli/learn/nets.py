@@ -208,11 +208,12 @@ def relu_backward_(g: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
 def weight_grad(x: torch.Tensor, g: torch.Tensor, out: torch.Tensor) -> None:
     """out [G, in, out] (a strided view into a flat gradient) = x^T @ g, for x [G, B, in], g [G, B, out].
 
-    Written straight into `out` (bmm takes a strided output: no copy, 160 us less per [20, 98, 64]
-    product at paper-45) except for a single output column: there bmm's result depends on the
-    output's strides (a matrix-vector path; measured on this MKL build), so it is computed
-    contiguous and copied, as autograd's gradient is."""
-    if out.shape[-1] == 1:
-        out.copy_(torch.bmm(x.transpose(1, 2), g))
-    else:
-        torch.bmm(x.transpose(1, 2), g, out=out)
+    Computed as autograd computes it, into a new contiguous tensor, then copied into `out`: bmm's
+    result can depend on its output's strides (with a strided output, torch loops over the G
+    matrices; with a contiguous one, MKL's batched GEMM may split the work otherwise), and where
+    it does depends on the CPU and the thread count. Writing straight into the strided view gave
+    autograd's bits on one Intel machine at 1 and 2 threads but not on an AMD EPYC (Zen 1) at 2
+    threads (one ulp in a [G, 6, 16] gradient), so the copy makes the equality hold by
+    construction. Its cost there: +0.9% per R = 10 gradient step at 1 thread (within the noise),
+    12% less at 2 threads (51.9 -> 45.8 ms: the batched GEMM uses both; docs/performance.md)."""
+    out.copy_(torch.bmm(x.transpose(1, 2), g))
