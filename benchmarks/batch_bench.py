@@ -7,7 +7,9 @@ logging `--record summary`) twice in one process: as one batched learner (R x N 
 R environments in one simulator batch) and one by one. Prints episodes/s of both and the ratio
 (target: batched >= 3x), then projects `pfdrl compare --users 30,45 --seeds 10` (3 algorithms
 x 10 seeds x 2 user counts at the default budget) on this machine with --jobs 2 from the
-measured per-episode cost, and reports the peak RSS against the replay buffers' bytes.
+measured per-episode cost, prints the study's matmul floor on this machine (its fp32 matmul
+FLOPs at the measured one-thread matmul rate, over 2 workers: no implementation of the same
+learner goes below it on these cores), and reports the peak RSS against the replay buffers' bytes.
 `--paper-learner` trains the paper's learner (eq 7's reward, raw o_n: shaping none, obs_encoding
 raw) instead of the defaults (ego inputs, hover shaping), to price the two.
 """
@@ -17,16 +19,20 @@ from __future__ import annotations
 import argparse
 import os
 import resource
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-from pfdrl_cli.learn import LearnerConfig
-from pfdrl_cli.learn.buffer import ReplayBuffer
-from pfdrl_cli.sim import load_scenario
-from pfdrl_cli.training import TrainSpec, train
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from train_bench import matmul_peak, timed, update_flops  # noqa: E402
+
+from pfdrl_cli.learn import LearnerConfig, StackedMaddpg  # noqa: E402
+from pfdrl_cli.learn.buffer import ReplayBuffer  # noqa: E402
+from pfdrl_cli.sim import UavMecEnv, load_scenario  # noqa: E402
+from pfdrl_cli.training import TrainSpec, train  # noqa: E402
 
 WARM_EPISODES = 2  # untimed: the 256-step warm-up and the first batch_size transitions fall in these
 
@@ -84,12 +90,46 @@ def main() -> None:
           f"M=45 cost for all; 30 users costs about the same): {study_eps * per_ep / 60:.1f} min in one process "
           f"at this batch size; {study_eps * per_ep / jobs / 60:.1f} min with --jobs {jobs} (the default here) "
           f"if the workers did not slow each other (they share the memory bandwidth: time the real command)")
+    print(matmul_floor(args.preset, paper, jobs, runs_per_pass=5))
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     S = sc.state_dim
     per = ReplayBuffer.bytes_per_transition(S, sc.num_uavs, cfg.obs_encoding == "ego")  # floats + ego orders
     buf_mb = args.runs * cfg.buffer_size * per / 2**20
     print(f"peak RSS {rss_mb:.0f} MB; replay buffers of the batched learner {buf_mb:.0f} MB; "
           f"RSS - buffers = {rss_mb - buf_mb:.0f} MB (target <= 500 MB)")
+
+
+def matmul_floor(preset: str, paper: dict[str, str], jobs: int, runs_per_pass: int) -> str:
+    """The study's matmul work at this machine's fp32 rate: a floor no implementation of the same
+    learner (same batch, widths, gradient steps per slot, fp32) can go below on these cores.
+
+    FLOPs per gradient step from the layer sizes (train_bench.update_flops), times the study's
+    gradient steps (300 episodes x 200 slots past the warm-up, at the preset's cadence) for each
+    user count, over `jobs` workers of one thread at (a) a 2048^2 matmul's rate and (b) the rate
+    of the step's commonest product, [G', 256, 64] @ [G', 64, 64] for a pass of `runs_per_pass` runs.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # compare's workers: one thread each
+    try:
+        peak = max(matmul_peak() for _ in range(2))
+        G = runs_per_pass * 4
+        a, w = torch.randn(G, 256, 64), torch.randn(G, 64, 64)
+        out = torch.empty(G, 256, 64)
+        bmm_rate = max(2 * G * 256 * 64 * 64 / timed(lambda: torch.bmm(a, w, out=out), 200) / 1e9 for _ in range(2))
+    finally:
+        torch.set_num_threads(threads)
+    flops = 0.0
+    for users in ("paper-30", "paper-45"):
+        sc = load_scenario(users)
+        cfg = LearnerConfig.from_preset(preset, **paper)
+        env = UavMecEnv(sc, 1, seed=0)
+        one = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=[0])
+        steps = (300 * sc.episode_slots - cfg.warmup_steps) // cfg.update_every * cfg.updates_per_step
+        flops += 3 * 10 * steps * update_flops(one, cfg.batch_size)  # 3 algorithms x 10 seeds
+    return (f"matmul floor of the study ({flops / 1e12:.0f} TFLOP fp32, --jobs {jobs} workers of 1 thread): "
+            f"{flops / (jobs * peak * 1e9) / 60:.1f} min at the 2048^2 matmul rate ({peak:.1f} GFLOP/s per "
+            f"thread), {flops / (jobs * bmm_rate * 1e9) / 60:.1f} min at the step's [{G}, 256, 64] @ [64, 64] "
+            f"rate ({bmm_rate:.1f} GFLOP/s)")
 
 
 if __name__ == "__main__":

@@ -189,10 +189,15 @@ def backward_keep(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], inputs: S
         # dL/dh_i into the memory of h_(i+1), read for the last time just above (the same bits:
         # a contiguous output of the same shape), when the sizes agree: warm memory, not new
         dead = inputs[i + 1] if i + 1 < len(inputs) else None
-        if dead is not None and dead.shape == (*g.shape[:2], w.shape[1]):
-            g = torch.bmm(g, w.transpose(1, 2), out=dead)
+        out = dead if dead is not None and dead.shape == (*g.shape[:2], w.shape[1]) else None
+        if w.shape[2] == 1:
+            # a one-wide layer (the critic's Q): g [G, B, 1] @ w^T [G, 1, in] has one product per
+            # element and nothing to sum, so the broadcast product gives bmm's bits; MKL's K = 1
+            # batched GEMM took 10x as long (1,428 against 141 us at [20, 256, 1] @ [20, 1, 64] on
+            # an AMD EPYC, Zen 1; docs/performance.md, session 10)
+            g = torch.mul(g, w.transpose(1, 2)) if out is None else torch.mul(g, w.transpose(1, 2), out=out)
         else:
-            g = g.bmm(w.transpose(1, 2))
+            g = g.bmm(w.transpose(1, 2)) if out is None else torch.bmm(g, w.transpose(1, 2), out=out)
         if i > 0:
             relu_backward_(g, inputs[i])
     return g
