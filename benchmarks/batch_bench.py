@@ -17,6 +17,7 @@ raw) instead of the defaults (ego inputs, hover shaping), to price the two.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import resource
 import sys
@@ -29,8 +30,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_bench import matmul_peak, timed, update_flops  # noqa: E402
 
+from pfdrl_cli.commands.compare import DEFAULT_EPISODES  # noqa: E402
 from pfdrl_cli.learn import LearnerConfig, StackedMaddpg  # noqa: E402
 from pfdrl_cli.learn.buffer import ReplayBuffer  # noqa: E402
+from pfdrl_cli.learn.maddpg import RUNS_PER_PASS_CPU  # noqa: E402
 from pfdrl_cli.sim import UavMecEnv, load_scenario  # noqa: E402
 from pfdrl_cli.training import TrainSpec, train  # noqa: E402
 
@@ -84,38 +87,41 @@ def main() -> None:
     print(f"one by one: {alone:7.2f} s  {eps / alone:6.2f} episodes/s")
     print(f"ratio     : {alone / batched:.2f}x (target >= 3x)")
     per_ep = batched / eps
-    study_eps = 3 * 10 * 2 * 300
+    study_eps = 3 * 10 * 2 * DEFAULT_EPISODES
     jobs = os.cpu_count() or 1  # compare's default --jobs, each worker with 1 torch thread
     print(f"projected `pfdrl compare --users 30,45 --seeds 10` (default 300 episodes, 18,000 run-episodes, "
           f"M=45 cost for all; 30 users costs about the same): {study_eps * per_ep / 60:.1f} min in one process "
           f"at this batch size; {study_eps * per_ep / jobs / 60:.1f} min with --jobs {jobs} (the default here) "
           f"if the workers did not slow each other (they share the memory bandwidth: time the real command)")
-    print(matmul_floor(args.preset, paper, jobs, runs_per_pass=5))
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     S = sc.state_dim
     per = ReplayBuffer.bytes_per_transition(S, sc.num_uavs, cfg.obs_encoding == "ego")  # floats + ego orders
     buf_mb = args.runs * cfg.buffer_size * per / 2**20
     print(f"peak RSS {rss_mb:.0f} MB; replay buffers of the batched learner {buf_mb:.0f} MB; "
           f"RSS - buffers = {rss_mb - buf_mb:.0f} MB (target <= 500 MB)")
+    if args.device == "cpu":  # after the RSS reading: the floor's learners would add to it
+        print(matmul_floor(args.preset, paper, jobs))
 
 
-def matmul_floor(preset: str, paper: dict[str, str], jobs: int, runs_per_pass: int) -> str:
-    """The study's matmul work at this machine's fp32 rate: a floor no implementation of the same
-    learner (same batch, widths, gradient steps per slot, fp32) can go below on these cores.
+def matmul_floor(preset: str, paper: dict[str, str], jobs: int) -> str:
+    """The study's matmul work at this machine's fp32 rate, over `jobs` workers of one thread.
 
     FLOPs per gradient step from the layer sizes (train_bench.update_flops), times the study's
-    gradient steps (300 episodes x 200 slots past the warm-up, at the preset's cadence) for each
-    user count, over `jobs` workers of one thread at (a) a 2048^2 matmul's rate and (b) the rate
-    of the step's commonest product, [G', 256, 64] @ [G', 64, 64] for a pass of `runs_per_pass` runs.
+    gradient steps per run (`maybe_update`'s rounds over compare's default episodes, from the
+    end of the warm-up on) for each user count. At (a) a 2048^2 matmul's rate this is a floor no
+    implementation of the same learner (same batch, widths, gradient steps per slot, fp32) goes
+    below on these cores; at (b) the rate of the step's commonest product, [G', 256, H] @
+    [G', H, H] for a pass of RUNS_PER_PASS_CPU runs, it estimates what the matmuls cost in practice.
     """
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # compare's workers: one thread each
+    sc45 = load_scenario("paper-45")
+    H = LearnerConfig.from_preset(preset).hidden[0]
+    G = RUNS_PER_PASS_CPU * sc45.num_uavs
     try:
         peak = max(matmul_peak() for _ in range(2))
-        G = runs_per_pass * 4
-        a, w = torch.randn(G, 256, 64), torch.randn(G, 64, 64)
-        out = torch.empty(G, 256, 64)
-        bmm_rate = max(2 * G * 256 * 64 * 64 / timed(lambda: torch.bmm(a, w, out=out), 200) / 1e9 for _ in range(2))
+        a, w, out = torch.randn(G, 256, H), torch.randn(G, H, H), torch.empty(G, 256, H)
+        bmm_rate = max(2 * G * 256 * H * H / timed(lambda: torch.bmm(a, w, out=out), 200) / 1e9 for _ in range(2))
     finally:
         torch.set_num_threads(threads)
     flops = 0.0
@@ -123,14 +129,16 @@ def matmul_floor(preset: str, paper: dict[str, str], jobs: int, runs_per_pass: i
         sc = load_scenario(users)
         cfg = LearnerConfig.from_preset(preset, **paper)
         env = UavMecEnv(sc, 1, seed=0)
-        one = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=[0])
-        steps = (300 * sc.episode_slots - cfg.warmup_steps) // cfg.update_every * cfg.updates_per_step
+        # a learner for its layer sizes only: a buffer of one batch, not the 100,000-transition one
+        one = StackedMaddpg(dataclasses.replace(cfg, buffer_size=cfg.batch_size), env.obs_index, env.state_dim)
+        # maybe_update runs at env steps t = warmup_steps .. T with t % update_every == 0
+        T, u, w0 = DEFAULT_EPISODES * sc.episode_slots, cfg.update_every, max(cfg.warmup_steps, 1)
+        steps = (T // u - (w0 - 1) // u) * cfg.updates_per_step
         flops += 3 * 10 * steps * update_flops(one, cfg.batch_size)  # 3 algorithms x 10 seeds
-    return (f"matmul floor of the study ({flops / 1e12:.0f} TFLOP fp32, --jobs {jobs} workers of 1 thread): "
-            f"{flops / (jobs * peak * 1e9) / 60:.1f} min at the 2048^2 matmul rate ({peak:.1f} GFLOP/s per "
-            f"thread), {flops / (jobs * bmm_rate * 1e9) / 60:.1f} min at the step's [{G}, 256, 64] @ [64, 64] "
-            f"rate ({bmm_rate:.1f} GFLOP/s)")
-
+    return (f"matmul work of the study: {flops / 1e12:.0f} TFLOP fp32; with --jobs {jobs} workers of 1 thread: "
+            f"floor {flops / (jobs * peak * 1e9) / 60:.1f} min at the 2048^2 matmul rate ({peak:.1f} GFLOP/s per "
+            f"thread), estimate {flops / (jobs * bmm_rate * 1e9) / 60:.1f} min at the step's [{G}, 256, {H}] @ "
+            f"[{H}, {H}] rate ({bmm_rate:.1f} GFLOP/s)")
 
 if __name__ == "__main__":
     main()

@@ -8,8 +8,12 @@ default budget) and writes the task's checkpoint with the training loop's own `_
 resume files with the buffers, the step that used to double the peak). Prints the peak RSS of the
 process (ru_maxrss) after the fill and after the checkpoint, each minus the buffers' bytes, and
 the peak of a fresh process that resumes the task from those files with the training loop's own
-`_resume` (which also recomputes the ego orders the files leave out). Training itself allocates
-nothing that grows with the buffer (batch_bench.py measures it).
+`_resume` (which also recomputes the ego orders the files leave out). `--train-episodes K` (default
+2) then has a third process resume the task through `training.train` itself and train K more
+episodes of every run, as a compare worker does at the end of its 300 episodes (full buffers,
+gradient steps, MCAP logs of every slot, and the final checkpoint of the 10 runs), and prints
+the peak RSS of its last K - 1 episodes and that checkpoint: the kernel's high-water mark is
+reset (/proc/self/clear_refs) after the first episode, so the resume's own peak is left out.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ import torch
 
 from pfdrl_cli import training
 from pfdrl_cli.learn import LearnerConfig, StackedMaddpg
-from pfdrl_cli.sim import UavMecEnv, load_scenario
+from pfdrl_cli.sim import Scenario, UavMecEnv, load_scenario
 
 
 def peak_mb() -> float:
@@ -46,11 +50,16 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--fill", type=int, default=60_000)
     ap.add_argument("--scenario", default="paper-45")
+    ap.add_argument("--train-episodes", type=int, default=2)
     ap.add_argument("--resume-from", type=Path, default=None, help=argparse.SUPPRESS)  # the child process
+    ap.add_argument("--train-from", type=Path, default=None, help=argparse.SUPPRESS)  # the other child
     args = ap.parse_args()
     torch.set_num_threads(1)
     sc = load_scenario(args.scenario)
     env = UavMecEnv(sc, num_envs=1, seed=0)
+    if args.train_from is not None:
+        train_child(args.train_from, sc, args.runs, args.train_episodes)
+        return
     if args.resume_from is not None:
         learner = StackedMaddpg(LearnerConfig(), env.obs_index, env.state_dim, seeds=list(range(args.runs)))
         t0 = time.perf_counter()
@@ -79,13 +88,19 @@ def main() -> None:
         spec = training.TrainSpec(scenario=sc, learner=cfg, episodes=300, seeds=tuple(range(R)),
                                   run_dirs=tuple(run.run_dir for run in runs))
         t0 = time.perf_counter()
-        training._checkpoint(learner, runs, [_NoLog() for _ in runs], 0, spec, 0.0)
+        # at env step 60,000 (300 episodes of 200 slots): a resumed run is past its warm-up
+        training._checkpoint(learner, runs, [_NoLog() for _ in runs], 300 * sc.episode_slots, spec, 0.0)
         ckpt_s = time.perf_counter() - t0
         resume_mb = sum((run.run_dir / training.RESUME_FILE).stat().st_size for run in runs) / 2**20
         after_ckpt = peak_mb()
         child = subprocess.run([sys.executable, __file__, "--resume-from", tmp, "--runs", str(R),
                                 "--scenario", args.scenario], capture_output=True, text=True, check=True)
         resume_peak, resume_buf, resume_s, resumed = child.stdout.split()
+        trained = None
+        if args.train_episodes >= 2:
+            trained = subprocess.run([sys.executable, __file__, "--train-from", tmp, "--runs", str(R), "--scenario",
+                                      args.scenario, "--train-episodes", str(args.train_episodes)],
+                                     capture_output=True, text=True, check=True).stdout.split()
     print(f"{args.scenario}, R = {R} runs, {len(learner.buffer):,} of {cfg.buffer_size:,} transitions per run")
     print(f"replay buffers (preallocated): {buffer_mb:,.0f} MB; resume files written: {resume_mb:,.0f} MB "
           f"in {ckpt_s:.1f} s")
@@ -94,6 +109,39 @@ def main() -> None:
           f"(target: buffers + 500 MB)")
     print(f"peak RSS of a fresh process resuming it ({resumed} transitions per run, {float(resume_s):.1f} s): "
           f"{float(resume_peak):,.0f} MB = buffers + {float(resume_peak) - float(resume_buf):,.0f} MB")
+    if trained is not None:
+        hwm, first_hwm, buf, wall = (float(x) for x in trained)
+        print(f"training on from there, {args.train_episodes} episodes per run ({wall:.0f} s, --record all, the "
+              f"final checkpoint included): peak RSS of the last {args.train_episodes - 1} and the checkpoint "
+              f"{hwm:,.0f} MB = buffers + {hwm - buf:,.0f} MB (resume and first episode: buffers + "
+              f"{first_hwm - buf:,.0f} MB)")
+
+
+def _status_mb(key: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) / 1024  # kB
+    raise KeyError(key)
+
+
+def train_child(root: Path, sc: Scenario, R: int, episodes: int) -> None:
+    """Resume the task in `root` through training.train and train `episodes` more episodes per run;
+    prints the peak RSS after the first of them (VmHWM reset then), the peak before, the
+    buffers' MB and the wall time."""
+    from pfdrl_cli.learn.buffer import ReplayBuffer
+
+    cfg = LearnerConfig()
+    dirs = tuple(root / f"s{i}" for i in range(R))
+    spec = training.TrainSpec(scenario=sc, learner=cfg, episodes=300 + episodes, seeds=tuple(range(R)),
+                              run_dirs=dirs, record="all", checkpoint_every=0, resume=True)
+    t0, first_hwm = time.perf_counter(), None
+    for ev in training.train(spec):
+        if first_hwm is None and isinstance(ev, training.EpisodeEvent) and ev.run == R - 1:
+            first_hwm = _status_mb("VmHWM")
+            Path("/proc/self/clear_refs").write_text("5")  # reset the high-water mark to the current RSS
+    S, N = sc.state_dim, sc.num_uavs
+    buf = R * cfg.buffer_size * ReplayBuffer.bytes_per_transition(S, N, cfg.obs_encoding == "ego") / 2**20
+    print(f"{_status_mb('VmHWM'):.0f} {first_hwm:.0f} {buf:.0f} {time.perf_counter() - t0:.0f}")
 
 
 if __name__ == "__main__":

@@ -30,7 +30,6 @@ from typing import Any
 
 import numpy as np
 
-from pfdrl_cli.atomic import atomic_write
 from pfdrl_cli.errors import RunFailure, UsageError
 from pfdrl_cli.sim import Scenario, UavMecEnv, spawn_env_seeds
 from pfdrl_cli.sim import physics as ph
@@ -287,10 +286,8 @@ def _pop_metrics(r: _Run, learner: Any) -> dict[str, Any]:
 def _checkpoint(learner: Any, runs: list[_Run], writers: list[Any], env_steps: int, spec: TrainSpec,
                 wall_s: float) -> str:
     """Write `checkpoint/ep<K>` into every run's log and refresh each run's resume file."""
-    from safetensors.torch import save
-
     from pfdrl_cli.record import write_summary
-    from pfdrl_cli.record.writer import canonical_safetensors
+    from pfdrl_cli.record.writer import write_safetensors
 
     # The buffers as views, not a copy (ReplayBuffer.state_dict): serialised run by run below.
     full = {**learner.state_dict(), **learner.buffer.state_dict()}
@@ -306,8 +303,9 @@ def _checkpoint(learner: Any, runs: list[_Run], writers: list[Any], env_steps: i
             "episodes_spawned": str(r.episodes_done),
         }
         tensors = _single_run(dict(full), r, learner)
-        data = canonical_safetensors(save({k: v.contiguous().cpu() for k, v in tensors.items()}, resume_meta))
-        atomic_write(r.run_dir / RESUME_FILE, data, "; the previous checkpoint stays usable")
+        # streamed from the tensors' memory (views of the buffers): no serialised copy of the file
+        arrays = {k: v.detach().contiguous().cpu().numpy() for k, v in tensors.items()}
+        write_safetensors(r.run_dir / RESUME_FILE, arrays, resume_meta, "; the previous checkpoint stays usable")
         r.last_checkpoint = name
         write_summary(r.run_dir, _summary(r, spec, "running", wall_s))
     return name

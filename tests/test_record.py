@@ -483,3 +483,28 @@ def test_write_summary_is_atomic(tmp_path):
     p = write_summary(tmp_path / "r", {"a": np.float64(1.5), "b": np.arange(3)})
     assert json.loads(p.read_text()) == {"a": 1.5, "b": [0, 1, 2]}
     assert sorted(os.listdir(tmp_path / "r")) == ["summary.json"]  # no temp file left behind
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.dictionaries(st.text("abcXYZ._-0123", min_size=1, max_size=6),
+                       st.tuples(st.sampled_from(["float32", "float64", "int64", "int32", "int8", "uint8", "bool"]),
+                                 st.lists(st.integers(0, 3), max_size=3)),
+                       min_size=1, max_size=6),
+       st.dictionaries(st.text(min_size=1, max_size=5), st.text(max_size=8), max_size=3))
+def test_streamed_safetensors_equal_the_library_bytes(tmp_path_factory: Any, spec: dict[str, Any],
+                                                      meta: dict[str, str]) -> None:
+    # Resume files are streamed from the tensors' memory (write_safetensors) instead of built by
+    # safetensors' save and re-emitted by canonical_safetensors: the bytes must be the same,
+    # whatever the dtypes (the library orders tensors by dtype, then name), shapes (empty ones
+    # too) and metadata, and the file must load as the arrays.
+    from safetensors.numpy import load, save
+
+    from pfdrl_cli.record.writer import canonical_safetensors, write_safetensors
+
+    rng = np.random.default_rng(0)
+    arrays = {k: np.asarray(rng.standard_normal(shape) * 50).astype(dtype) for k, (dtype, shape) in spec.items()}
+    path = tmp_path_factory.mktemp("st") / "x.safetensors"
+    write_safetensors(path, arrays, meta)
+    assert path.read_bytes() == canonical_safetensors(save(arrays, metadata=meta))
+    loaded = load(path.read_bytes())
+    assert set(loaded) == set(arrays) and all(np.array_equal(loaded[k], arrays[k]) for k in arrays)

@@ -354,8 +354,8 @@ class StackedMaddpg:
         the ops autograd's backward of `_losses` runs, in its order where the order changes a
         rounding, so on this CPU build the gradients are autograd's bit for bit
         (tests/test_learn_math.py::test_manual_gradients_equal_autograd). What it saves: the
-        autograd graph, the copy of each gradient into the flat `grad`, a [G', B, H] product in
-        the actor loss's path, and a write to new memory per ReLU backward (docs/learners.md).
+        autograd graph, a [G', B, H] product in the actor loss's path, a K = 1 product at the
+        critic's Q layer, and a write to new memory per ReLU backward (docs/learners.md).
         """
         critic_loss, actor_loss, s = self._forward(theta.layers, mu, x)
         B = s["d"].shape[1]

@@ -7,8 +7,8 @@ the G axis with the bias added by `affine` (strided batches are free for bmm), s
 Python loop over agents or runs;
 Adam, per-agent clipping, aggregation, mixing and soft updates are single row-wise ops on `flat`.
 `forward_keep` / `backward_keep` are the training pass: the forward keeps each layer's input and
-the backward, written by hand with autograd's ops (same bits on the CPU), writes dL/dw and dL/db straight
-into the rows of the flat gradient.
+the backward, written by hand with autograd's ops (same bits on the CPU), puts dL/dw and dL/db
+into the rows of the flat gradient (no autograd graph, no `.grad` tensors per layer).
 """
 
 from __future__ import annotations
@@ -186,18 +186,19 @@ def backward_keep(layers: Sequence[tuple[torch.Tensor, torch.Tensor]], inputs: S
             torch.sum(g, 1, keepdim=True, out=grad_views[2 * i + 1])
         if i == 0 and not input_grad:
             return None
-        # dL/dh_i into the memory of h_(i+1), read for the last time just above (the same bits:
-        # a contiguous output of the same shape), when the sizes agree: warm memory, not new
+        # dL/dh_i into the memory of h_(i+1), read for the last time in the previous iteration (the
+        # same bits: a contiguous output of the same shape), when the sizes agree: warm memory, not new
         dead = inputs[i + 1] if i + 1 < len(inputs) else None
-        out = dead if dead is not None and dead.shape == (*g.shape[:2], w.shape[1]) else None
         if w.shape[2] == 1:
             # a one-wide layer (the critic's Q): g [G, B, 1] @ w^T [G, 1, in] has one product per
-            # element and nothing to sum, so the broadcast product gives bmm's bits; MKL's K = 1
-            # batched GEMM took 10x as long (1,428 against 141 us at [20, 256, 1] @ [20, 1, 64] on
-            # an AMD EPYC, Zen 1; docs/performance.md, session 10)
-            g = torch.mul(g, w.transpose(1, 2)) if out is None else torch.mul(g, w.transpose(1, 2), out=out)
+            # element and nothing to sum, so the broadcast product gives bmm's values and bits (up
+            # to the sign of a zero: a GEMM adds the product to +0); MKL's K = 1 batched GEMM is
+            # far slower on some CPUs (docs/performance.md, session 10)
+            g = torch.mul(g, w.transpose(1, 2))
+        elif dead is not None and dead.shape == (*g.shape[:2], w.shape[1]):
+            g = torch.bmm(g, w.transpose(1, 2), out=dead)
         else:
-            g = g.bmm(w.transpose(1, 2)) if out is None else torch.bmm(g, w.transpose(1, 2), out=out)
+            g = g.bmm(w.transpose(1, 2))
         if i > 0:
             relu_backward_(g, inputs[i])
     return g
@@ -213,12 +214,6 @@ def relu_backward_(g: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
 def weight_grad(x: torch.Tensor, g: torch.Tensor, out: torch.Tensor) -> None:
     """out [G, in, out] (a strided view into a flat gradient) = x^T @ g, for x [G, B, in], g [G, B, out].
 
-    Computed as autograd computes it, into a new contiguous tensor, then copied into `out`: bmm's
-    result can depend on its output's strides (with a strided output, torch loops over the G
-    matrices; with a contiguous one, MKL's batched GEMM may split the work otherwise), and where
-    it does depends on the CPU and the thread count. Writing straight into the strided view gave
-    autograd's bits on one Intel machine at 1 and 2 threads but not on an AMD EPYC (Zen 1) at 2
-    threads (one ulp in a [G, 6, 16] gradient), so the copy makes the equality hold by
-    construction. Its cost there: +0.9% per R = 10 gradient step at 1 thread (within the noise),
-    12% less at 2 threads (51.9 -> 45.8 ms: the batched GEMM uses both; docs/performance.md)."""
+    Computed contiguous, as autograd does, then copied: bmm's bits can depend on its output's
+    strides, in ways that differ between CPUs and thread counts (docs/performance.md, session 10)."""
     out.copy_(torch.bmm(x.transpose(1, 2), g))

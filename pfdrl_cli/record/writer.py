@@ -30,7 +30,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from pfdrl_cli import __version__
-from pfdrl_cli.atomic import atomic_write
+from pfdrl_cli.atomic import atomic_write, atomic_write_parts
 from pfdrl_cli.errors import RunFailure, UsageError
 from pfdrl_cli.jsonutil import json_default
 from pfdrl_cli.record import foxglove as fox
@@ -129,6 +129,38 @@ def canonical_safetensors(data: bytes) -> bytes:
     text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
     text += b" " * (-len(text) % 8)
     return b"".join((struct.pack("<Q", len(text)), text, memoryview(data)[8 + n :]))  # one copy, not two
+
+
+def write_safetensors(path: Path, arrays: Mapping[str, np.ndarray], metadata: Mapping[str, str],
+                      what: str = "") -> Path:
+    """Atomically write `canonical_safetensors(save(arrays, metadata))` (one array or more) to
+    `path`, streamed: the header, then each array's bytes straight from its memory, so no copy
+    of the file is built.
+
+    A resume file holds a run's replay buffer (~49 MB at paper-45 after 300 episodes); building it
+    in memory and re-emitting its header took two such copies at every checkpoint. The tensor
+    order and dtype names are the library's own, read off a `save` of one-element stand-ins
+    (it orders by dtype, then name), so the bytes are those of `canonical_safetensors(save(...))`
+    (tests/test_record.py checks it).
+    """
+    from safetensors.numpy import save
+
+    arrays = {str(k): np.require(v, requirements="C") for k, v in arrays.items()}  # 0-d stays 0-d
+    probe = canonical_safetensors(save({k: np.zeros(1, v.dtype) for k, v in arrays.items()}, metadata=dict(metadata)))
+    (n,) = struct.unpack("<Q", probe[:8])
+    layout = json.loads(probe[8 : 8 + n])
+    order = sorted(arrays, key=lambda k: layout[k]["data_offsets"][0])
+    header: dict[str, Any] = {"__metadata__": layout["__metadata__"]} if "__metadata__" in layout else {}
+    offset = 0
+    for k in order:
+        header[k] = {"dtype": layout[k]["dtype"], "shape": list(arrays[k].shape),
+                     "data_offsets": [offset, offset + arrays[k].nbytes]}
+        offset += arrays[k].nbytes
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    parts: list[bytes | memoryview] = [struct.pack("<Q", len(text)), text]
+    parts += [arrays[k].reshape(-1).view(np.uint8).data for k in order]
+    return atomic_write_parts(path, parts, what)
 
 
 # ---------------------------------------------------------------------------------------------
