@@ -161,9 +161,21 @@ def assert_manual_gradients_equal_autograd(learner: StackedMaddpg, theta: nets.S
                                 {"obs_encoding": "ego", "actor_reg": 0.0}, {"obs_encoding": "raw", "hidden": (8,)},
                                 {"obs_encoding": "ego", "hidden": (8, 6, 4)}, {"obs_encoding": "ego", "hidden": (1, 4)},
                                 {"obs_encoding": "raw", "n_step": 3}])
-def test_manual_gradients_equal_autograd(kw: dict[str, object]) -> None:
+@pytest.mark.parametrize("threads", [1, 2])
+def test_manual_gradients_equal_autograd(kw: dict[str, object], threads: int) -> None:
     # `_backward` takes the gradients by hand; autograd on `_losses` (the same forward) is the
-    # reference: every gradient of every network must be the same float32 bits, alone and stacked.
+    # reference: every gradient of every network must be the same float32 bits, alone and stacked,
+    # at 1 and 2 threads (MKL splits a product's work by thread count: a weight gradient written
+    # into a strided view was 1 ulp off at 2 threads on one CPU and exact at 1; docs/learners.md)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        _check_manual_gradients(kw)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _check_manual_gradients(kw: dict[str, object]) -> None:
     for seeds in ((0,), (0, 1, 2)):
         learner = make(seeds=seeds, fill=0, **kw)
         R, rng = len(seeds), np.random.default_rng(7)
