@@ -338,10 +338,6 @@ def _resume(learner: Any, runs: list[_Run]) -> int:
     as it would have without the stop (a batched run equals that run alone, bit for bit).
     """
     import torch
-    from safetensors import SafetensorError
-    from safetensors.torch import load
-
-    from pfdrl_cli.errors import DataError
 
     buffer_keys = {f"buffer.{k}" for k in learner.buffer.FIELDS}
     sds, steps = [], set()
@@ -349,16 +345,9 @@ def _resume(learner: Any, runs: list[_Run]) -> int:
         path = r.run_dir / RESUME_FILE
         if not path.is_file():
             raise UsageError(f"--resume {r.run_dir}: no {RESUME_FILE} (the run never reached a checkpoint)")
-        data = path.read_bytes()
-        try:
-            sd = load(data)
-            meta = _safetensors_metadata(data)
-        except (SafetensorError, ValueError) as e:
-            raise DataError(f"{path}: not a valid safetensors resume file ({e})") from None
+        # R > 1: the buffers are not read here, but run by run below, as their rows are filled
+        sd, meta = _read_resume(path, skip=buffer_keys if len(runs) > 1 else set())
         _check_resume_config(learner, sd, path)
-        if len(runs) > 1:  # the buffers are read again below, one file at a time
-            for k in buffer_keys:
-                sd.pop(k, None)
         sds.append(sd)
         r.episodes_done = int(meta["episodes_done"])
         r.last_checkpoint = meta["checkpoint"]
@@ -383,9 +372,53 @@ def _resume(learner: Any, runs: list[_Run]) -> int:
     merged.pop("buffer.size", None)  # load the nets, Adam and counters; then the buffers, run by run
     merged.pop("buffer.ptr", None)
     learner.load_state_dict(merged)
-    # the buffers run by run, each file read again when its turn comes: one file in memory at a time
-    learner.buffer.load_runs(load((r.run_dir / RESUME_FILE).read_bytes()) for r in runs)
+    # each run's buffer fields read from its file one at a time, as load_runs copies them in: one
+    # field of one file in memory beside the buffers, not a whole file and its parsed copy
+    learner.buffer.load_runs(_LazyResume(r.run_dir / RESUME_FILE) for r in runs)
     return steps.pop()
+
+
+def _read_resume(path: Path, skip: set[str]) -> tuple[dict[str, Any], dict[str, str]]:
+    """(tensors but those in `skip`, metadata) of a resume file, parsed by safetensors only (a
+    file that is not valid safetensors is a one-line DataError). Tensors are read one by one
+    from the file (safe_open), not from a copy of the whole file in memory."""
+    from safetensors import SafetensorError, safe_open
+
+    from pfdrl_cli.errors import DataError
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            return {k: f.get_tensor(k) for k in f.keys() if k not in skip}, dict(meta)
+    except (SafetensorError, ValueError) as e:
+        raise DataError(f"{path}: not a valid safetensors resume file ({e})") from None
+
+
+class _LazyResume:
+    """A resume file's tensors as `ReplayBuffer.load_runs` reads them (`[key]`, `pop(key, default)`),
+    each read from the file when asked and not kept."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __getitem__(self, key: str) -> Any:
+        from safetensors import SafetensorError, safe_open
+
+        from pfdrl_cli.errors import DataError
+
+        try:
+            with safe_open(str(self.path), framework="pt") as f:
+                if key not in f.keys():
+                    raise KeyError(key)
+                return f.get_tensor(key)
+        except (SafetensorError, ValueError) as e:
+            raise DataError(f"{self.path}: not a valid safetensors resume file ({e})") from None
+
+    def pop(self, key: str, default: Any = None) -> Any:
+        try:
+            return self[key]
+        except KeyError:
+            return default
 
 
 def _check_resume_config(learner: Any, sd: dict[str, Any], path: Path) -> None:

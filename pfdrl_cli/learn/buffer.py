@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -205,9 +206,10 @@ class ReplayBuffer:
         d[prefix + "size"] = torch.tensor(self.size, dtype=torch.int64)
         return d
 
-    def load_runs(self, ds: Iterable[dict[str, torch.Tensor]], prefix: str = "buffer.") -> None:
-        """Run i's rows from the i-th dict of `ds`, each saved by a one-run buffer at the same ring
-        position (the caller checks that).
+    def load_runs(self, ds: Iterable[Any], prefix: str = "buffer.") -> None:
+        """Run i's rows from the i-th dict of `ds` (or anything with `[key]` and `pop(key, default)`:
+        training reads each field from the run's file when it is asked for), each saved by a
+        one-run buffer at the same ring position (the caller checks that).
 
         `ds` is iterated once, run by run, and each dict's fields are dropped as they are copied,
         so a generator that loads each run's file when asked keeps one run's file in memory at a
