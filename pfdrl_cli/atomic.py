@@ -31,4 +31,7 @@ def atomic_write_parts(path: Path, parts: Iterable[bytes | memoryview], what: st
     except OSError as e:
         tmp.unlink(missing_ok=True)
         raise RunFailure(f"cannot write {path}: {e.strerror or e}{what}") from None
+    except BaseException:  # Ctrl-C during a large write: no temp file left beside the target
+        tmp.unlink(missing_ok=True)
+        raise
     return path

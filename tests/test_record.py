@@ -487,7 +487,8 @@ def test_write_summary_is_atomic(tmp_path):
 
 @settings(max_examples=25, deadline=None)
 @given(st.dictionaries(st.text("abcXYZ._-0123", min_size=1, max_size=6),
-                       st.tuples(st.sampled_from(["float32", "float64", "int64", "int32", "int8", "uint8", "bool"]),
+                       st.tuples(st.sampled_from(["float32", "float64", "int64", "int32", "int8", "uint8", "bool",
+                                                  ">f4", ">i8"]),
                                  st.lists(st.integers(0, 3), max_size=3)),
                        min_size=1, max_size=6),
        st.dictionaries(st.text(min_size=1, max_size=5), st.text(max_size=8), max_size=3))

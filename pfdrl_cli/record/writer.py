@@ -141,11 +141,14 @@ def write_safetensors(path: Path, arrays: Mapping[str, np.ndarray], metadata: Ma
     in memory and re-emitting its header took two such copies at every checkpoint. The tensor
     order and dtype names are the library's own, read off a `save` of one-element stand-ins
     (it orders by dtype, then name), so the bytes are those of `canonical_safetensors(save(...))`
-    (tests/test_record.py checks it).
+    for C-contiguous arrays (tests/test_record.py checks it; the library's numpy `save` copies a
+    non-contiguous array's memory as it lies, this writes its values).
     """
     from safetensors.numpy import save
 
-    arrays = {str(k): np.require(v, requirements="C") for k, v in arrays.items()}  # 0-d stays 0-d
+    # C order and little-endian, as the format stores them (0-d stays 0-d; native x86 arrays are not copied)
+    arrays = {str(k): np.require(v, requirements="C") for k, v in arrays.items()}
+    arrays = {k: v.astype(v.dtype.newbyteorder("<"), copy=False) for k, v in arrays.items()}
     probe = canonical_safetensors(save({k: np.zeros(1, v.dtype) for k, v in arrays.items()}, metadata=dict(metadata)))
     (n,) = struct.unpack("<Q", probe[:8])
     layout = json.loads(probe[8 : 8 + n])
