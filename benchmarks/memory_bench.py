@@ -1,6 +1,6 @@
 """Peak RSS of a batched compare task against its replay buffers (issue #6: <= buffers + 500 MB).
 
-    python benchmarks/memory_bench.py [--runs 10] [--fill 60000] [--scenario paper-45]
+    python benchmarks/memory_bench.py [--runs 10] [--fill 60000] [--scenario paper-45] [--train-episodes 2]
 
 Builds the learner of one batched task (R runs, the default CPU preset: 100,000 transitions per
 run, preallocated), fills every run's buffer with `--fill` transitions (60,000 = the 300-episode

@@ -19,6 +19,7 @@ optimiser state for `evaluate` and for sharing (no replay buffer: it is large).
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
@@ -378,20 +379,25 @@ def _resume(learner: Any, runs: list[_Run]) -> int:
     return steps.pop()
 
 
-def _read_resume(path: Path, skip: set[str]) -> tuple[dict[str, Any], dict[str, str]]:
-    """(tensors but those in `skip`, metadata) of a resume file, parsed by safetensors only (a
-    file that is not valid safetensors is a one-line DataError). Tensors are read one by one
-    from the file (safe_open), not from a copy of the whole file in memory."""
+@contextlib.contextmanager
+def _open_resume(path: Path) -> Iterator[Any]:
+    """safetensors' `safe_open` on a resume file (tensors read one by one from the file, not from a
+    copy of it in memory); a file that is not valid safetensors is a one-line DataError."""
     from safetensors import SafetensorError, safe_open
 
     from pfdrl_cli.errors import DataError
 
     try:
         with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-            return {k: f.get_tensor(k) for k in f.keys() if k not in skip}, dict(meta)
+            yield f
     except (SafetensorError, ValueError) as e:
         raise DataError(f"{path}: not a valid safetensors resume file ({e})") from None
+
+
+def _read_resume(path: Path, skip: set[str]) -> tuple[dict[str, Any], dict[str, str]]:
+    """(tensors but those in `skip`, metadata) of a resume file."""
+    with _open_resume(path) as f:
+        return {k: f.get_tensor(k) for k in f.keys() if k not in skip}, dict(f.metadata() or {})
 
 
 class _LazyResume:
@@ -402,17 +408,10 @@ class _LazyResume:
         self.path = path
 
     def __getitem__(self, key: str) -> Any:
-        from safetensors import SafetensorError, safe_open
-
-        from pfdrl_cli.errors import DataError
-
-        try:
-            with safe_open(str(self.path), framework="pt") as f:
-                if key not in f.keys():
-                    raise KeyError(key)
-                return f.get_tensor(key)
-        except (SafetensorError, ValueError) as e:
-            raise DataError(f"{self.path}: not a valid safetensors resume file ({e})") from None
+        with _open_resume(self.path) as f:
+            if key not in f.keys():
+                raise KeyError(key)
+            return f.get_tensor(key)
 
     def pop(self, key: str, default: Any = None) -> Any:
         try:

@@ -280,6 +280,25 @@ def test_a_batch_resumes_as_one_learner_exactly_and_refuses_runs_stopped_apart(t
         list(train(_batch_spec(apart, (0, 1), 6, resume=True)))
 
 
+@pytest.mark.parametrize("damage", ["truncated", "garbage"])
+def test_a_damaged_resume_file_is_refused_with_one_line_and_nothing_is_written(tmp_path: Path, damage: str):
+    # `_resume` reads the files tensor by tensor (safe_open); a cut or foreign file must still be a
+    # one-line DataError naming it, before any run's log, summary or resume file is touched.
+    from pfdrl_cli.errors import DataError
+    from pfdrl_cli.training import train
+
+    dirs = [tmp_path / s for s in "ab"]
+    list(train(_batch_spec(dirs, (0, 1), 2)))
+    bad = dirs[1] / "resume.safetensors"
+    data = bad.read_bytes()
+    bad.write_bytes(data[: len(data) // 2] if damage == "truncated" else b"\x80\x04not a safetensors file" * 10)
+    before = {p: p.read_bytes() for d in dirs for p in sorted(d.iterdir())}
+    with pytest.raises(DataError, match="not a valid safetensors resume file") as e:
+        list(train(_batch_spec(dirs, (0, 1), 4, resume=True)))
+    assert str(bad) in str(e.value) and "\n" not in str(e.value)
+    assert {p: p.read_bytes() for d in dirs for p in sorted(d.iterdir())} == before
+
+
 def test_hover_shaping_adds_gamma_phi_next_minus_phi_to_the_stored_rewards_only(tmp_path: Path, capsys):
     """`--shaping hover` stores r + gamma Phi(s') - Phi(s) with Phi(s) = hover_reward(s) / (1 - gamma),
     Phi a function of the stored state alone (Ng et al. 1999); the log keeps eq 7's reward."""

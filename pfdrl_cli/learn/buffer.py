@@ -211,9 +211,9 @@ class ReplayBuffer:
         training reads each field from the run's file when it is asked for), each saved by a
         one-run buffer at the same ring position (the caller checks that).
 
-        `ds` is iterated once, run by run, and each dict's fields are dropped as they are copied,
-        so a generator that loads each run's file when asked keeps one run's file in memory at a
-        time besides these buffers (a 10-run resume held all ten files at once: +490 MB).
+        `ds` is iterated once, run by run, and each field is popped as it is copied, so a source
+        that reads each field from its file when asked keeps one field of one run in memory
+        besides these buffers (a 10-run resume once held all ten files at once: +490 MB).
         """
         for v in self.data.values():
             v.zero_()
