@@ -154,12 +154,14 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
     runs = [_Run(i, s, d) for i, (s, d) in enumerate(zip(spec.seeds, spec.run_dirs, strict=True))]
     env = UavMecEnv(sc, num_envs=R * E, seed=0)  # episode seeds always come from the runs
     learner = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=list(spec.seeds))
-    env_steps = 0
-    if spec.resume:
-        env_steps = _resume(learner, runs)
-    locks = [RunLock(r.run_dir).__enter__() for r in runs]
+    locks: list[RunLock] = []
     writers = []
     try:
+        # every lock before the resume reads: a busy directory is refused at once, before seconds
+        # of reading a file that its owner is about to replace; a refusal releases the locks taken
+        for r in runs:
+            locks.append(RunLock(r.run_dir).__enter__())
+        env_steps = _resume(learner, runs) if spec.resume else 0
         for r in runs:
             writers.append(RunWriter(
                 next_segment_path(r.run_dir), scenario=sc, algo=cfg.algo, seed=r.seed, config=spec.config_dict(),

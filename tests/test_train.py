@@ -299,6 +299,30 @@ def test_a_damaged_resume_file_is_refused_with_one_line_and_nothing_is_written(t
     assert {p: p.read_bytes() for d in dirs for p in sorted(d.iterdir())} == before
 
 
+
+def test_a_busy_run_is_refused_before_any_resume_file_is_read_and_the_locks_taken_are_released(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    # Run b of a 2-run batch is held by another trainer. The refusal must come from the lock, before
+    # `_resume` reads run a's file (seconds and buffers' worth of memory at full size, for a file
+    # its owner may be replacing), and run a's lock, taken first, must be free again afterwards.
+    from pfdrl_cli import training
+    from pfdrl_cli.errors import UsageError
+
+    dirs = [tmp_path / s for s in "ab"]
+    list(training.train(_batch_spec(dirs, (0, 1), 2)))
+    before = {p: p.read_bytes() for d in dirs for p in sorted(d.iterdir())}
+
+    def read_too_early(*args: object) -> None:
+        raise AssertionError("a resume file was read before every run's lock was taken")
+
+    monkeypatch.setattr(training, "_resume", read_too_early)
+    with training.RunLock(dirs[1]):
+        with pytest.raises(UsageError, match="another pfdrl process is training into it") as e:
+            list(training.train(_batch_spec(dirs, (0, 1), 4, resume=True)))
+        assert str(dirs[1]) in str(e.value)
+        with training.RunLock(dirs[0]):  # released by the refusal, not held until the process ends
+            pass
+    assert {p: p.read_bytes() for d in dirs for p in sorted(d.iterdir())} == before
 def test_hover_shaping_adds_gamma_phi_next_minus_phi_to_the_stored_rewards_only(tmp_path: Path, capsys):
     """`--shaping hover` stores r + gamma Phi(s') - Phi(s) with Phi(s) = hover_reward(s) / (1 - gamma),
     Phi a function of the stored state alone (Ng et al. 1999); the log keeps eq 7's reward."""
