@@ -93,14 +93,15 @@ def main() -> None:
         ckpt_s = time.perf_counter() - t0
         resume_mb = sum((run.run_dir / training.RESUME_FILE).stat().st_size for run in runs) / 2**20
         after_ckpt = peak_mb()
+        # the children's stdout carries their figures; their stderr (a traceback) goes to the terminal
         child = subprocess.run([sys.executable, __file__, "--resume-from", tmp, "--runs", str(R),
-                                "--scenario", args.scenario], capture_output=True, text=True, check=True)
+                                "--scenario", args.scenario], stdout=subprocess.PIPE, text=True, check=True)
         resume_peak, resume_buf, resume_s, resumed = child.stdout.split()
         trained = None
         if args.train_episodes >= 2:
             trained = subprocess.run([sys.executable, __file__, "--train-from", tmp, "--runs", str(R), "--scenario",
                                       args.scenario, "--train-episodes", str(args.train_episodes)],
-                                     capture_output=True, text=True, check=True).stdout.split()
+                                     stdout=subprocess.PIPE, text=True, check=True).stdout.split()
     print(f"{args.scenario}, R = {R} runs, {len(learner.buffer):,} of {cfg.buffer_size:,} transitions per run")
     print(f"replay buffers (preallocated): {buffer_mb:,.0f} MB; resume files written: {resume_mb:,.0f} MB "
           f"in {ckpt_s:.1f} s")
