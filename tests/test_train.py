@@ -66,6 +66,27 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path: Path, caps
     assert np.array_equal(_returns(full), _returns(part))
 
 
+def test_resume_keeps_the_runs_record_mode_unless_record_is_given(tmp_path: Path, capsys):
+    from mcap.reader import make_reader
+
+    def segment(name: str) -> tuple[str, int]:
+        """(the record mode in the segment's pfdrl.run config, its /pfdrl/step messages)."""
+        with open(out / name, "rb") as f:
+            reader = make_reader(f)
+            meta = next(m for m in reader.iter_metadata() if m.name == "pfdrl.run")
+            f.seek(0)
+            steps = sum(1 for _ in make_reader(f).iter_messages(topics=["/pfdrl/step"]))
+        return json.loads(meta.metadata["config"])["train"]["record"], steps
+
+    out = tmp_path / "run"
+    assert _train(capsys, "--episodes", "2", "--record", "summary", "--out", str(out))[0] == 0
+    assert _train(capsys, "--resume", str(out), "--episodes", "4")[0] == 0
+    assert segment("run.mcap") == ("summary", 0)
+    assert segment("run.1.mcap") == ("summary", 0)  # was "all": --record's default replaced the run's mode
+    assert _train(capsys, "--resume", str(out), "--episodes", "6", "--record", "all")[0] == 0
+    assert segment("run.2.mcap") == ("all", 2 * 20)  # 2 episodes of the smoke scenario's 20 slots
+
+
 def test_out_holding_a_run_is_refused_and_untouched(tmp_path: Path, capsys):
     out = tmp_path / "run"
     assert _train(capsys, "--episodes", "2", "--out", str(out))[0] == 0

@@ -40,7 +40,7 @@ def resolve_scenario(scenario: str | None, users: int | None, uavs: int | None, 
 
 def _command(
     users: int = typer.Option(None, "--users", help="Number of ground users M (30 or 45 pick the paper presets)."),
-    uavs: int = typer.Option(None, "--uavs", help="Number of UAVs N (default: the scenario's, 4)."),
+    uavs: int = typer.Option(None, "--uavs", help="Number of UAVs N (default: the scenario's; 4 in the paper presets)."),
     scenario: str = typer.Option(None, "--scenario", help="Scenario preset name or .toml path (default paper-30/-45)."),
     config: Path = typer.Option(None, "--config", help="A config.toml (e.g. runs/<run>/config.toml); flags "
                                 "override it."),
@@ -53,7 +53,7 @@ def _command(
                                "(Algorithm 1: one update and aggregation per slot) | smoke (tiny, for CI)."),
     out: Path = typer.Option(None, "--out", help="Run directory (created; refused if it holds another run)."),
     record: str = typer.Option(None, "--record", help="Which episodes' slots to log: all | every:K | summary "
-                               "[default: all]."),
+                               "[default: all; with --resume: the run's own]."),
     checkpoint_every: int = typer.Option(None, "--checkpoint-every", help="Episodes between checkpoints, 0: at the "
                                          "end only [default: 50]."),
     resume: Path = typer.Option(None, "--resume", help="Continue the run in this directory from its last checkpoint."),
@@ -70,6 +70,7 @@ def _command(
     envs = envs if envs is not None else ft.get("envs", 1)
     seed = seed if seed is not None else ft.get("seed", 0)
     preset = preset or ft.get("preset", "cpu")
+    record_flag = record  # --resume keeps the run's own mode unless --record is given
     record = record or ft.get("record", "all")
     checkpoint_every = checkpoint_every if checkpoint_every is not None else ft.get("checkpoint_every", 50)
     foxglove = foxglove if foxglove is not None else ft.get("foxglove", False)
@@ -96,7 +97,7 @@ def _command(
     if resume is not None:
         if config is not None:
             raise UsageError("--resume continues a run with its own configuration; --config does not apply")
-        spec = _resume_spec(resume, episodes, record, device)
+        spec = _resume_spec(resume, episodes, record_flag, device)
     else:
         sc = _resolve_train_scenario(scenario, users, uavs, file["scenario"], config)
         flags = {k: _parse_flag(k, v) for k, v in learner_flags.items() if v is not None}
@@ -215,7 +216,7 @@ def _check_device(device: str) -> None:
     raise UsageError(f"--device: '{device}' is not cpu or cuda[:K]")
 
 
-def _resume_spec(run_dir: Path, episodes: int | None, record: str, device: str):
+def _resume_spec(run_dir: Path, episodes: int | None, record: str | None, device: str):
     from pfdrl_cli.learn import LearnerConfig
     from pfdrl_cli.record import open_log
     from pfdrl_cli.training import RESUME_FILE, TrainSpec
@@ -233,7 +234,8 @@ def _resume_spec(run_dir: Path, episodes: int | None, record: str, device: str):
     train_cfg = config["train"]
     total = int(train_cfg["episodes"]) if episodes is None else episodes
     return TrainSpec(scenario=log.scenario, learner=learner, episodes=total, seeds=(int(meta["seed"]),),
-                     run_dirs=(run_dir,), num_envs=int(train_cfg["num_envs"]), record=record,
+                     run_dirs=(run_dir,), num_envs=int(train_cfg["num_envs"]),
+                     record=record or str(train_cfg.get("record", "all")),
                      checkpoint_every=int(train_cfg["checkpoint_every"]), foxglove=bool(train_cfg["foxglove"]),
                      command=invocation(), preset=str(train_cfg["preset"]), resume=True)
 
