@@ -95,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
         code = e.exit_code
     except typer.Abort:
         code = _fail("aborted", 130)
+    except click.exceptions.NoArgsIsHelpError as e:  # `pfdrl` or `pfdrl info` alone: the help, whole
+        print(e.format_message(), file=sys.stderr)
+        code = e.exit_code
     except click.exceptions.ClickException as e:  # bad option value, missing argument, unknown command
         if _DEBUG:
             traceback.print_exc()

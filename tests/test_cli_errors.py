@@ -281,6 +281,19 @@ def test_debug_shows_the_traceback(shared, capsys):
     assert code == 1 and "Traceback" in err and "not an MCAP" in err
 
 
+@pytest.mark.parametrize("argv", [[], ["info"]])
+def test_a_command_without_its_arguments_shows_its_whole_help_and_exits_2(capsys, argv: list[str]):
+    # click answers a bare group or a command with required arguments by its help (NoArgsIsHelpError);
+    # that help is shown as it is on stderr, not squeezed into one error line
+    code = main(argv)
+    cap = capsys.readouterr()
+    assert code == 2 and cap.out == ""
+    lines = cap.err.strip().splitlines()
+    assert lines[0] == "Usage: " + " ".join(["pfdrl", *argv]) + (" [OPTIONS] COMMAND [ARGS]..." if not argv else " [OPTIONS] {LOG}")
+    assert len(lines) > 5 and "pfdrl: error" not in cap.err
+    assert (not argv and any(line.strip().startswith("train ") for line in lines)) or "--json" in cap.err
+
+
 def test_run_lock_refuses_a_second_holder(tmp_path):
     from pfdrl_cli.training import RunLock
 

@@ -1,10 +1,10 @@
-"""Compare MADDPG, F-MADDPG and PF-MADDPG over seeds and scenarios: the paper's Table 1, Figs 2-4.
+"""Compare MADDPG, F-MADDPG and PF-MADDPG over seeds and scenarios: Table 1, Figs 2-3 (Fig. 4: --alphas).
 
 Each cell (scenario x algorithm [x alpha] x seed) is an ordinary run directory under --out
-(<out>/<scenario>/<algo>/s<seed>), so every run can be replayed and evaluated; each also writes
+(<out>/<scenario label>/<algo>[-a<alpha>]/s<seed>), so every run can be replayed and evaluated; each also writes
 a compact results.json from which the report is rebuilt without the logs (--from DIR...).
-Re-running the same command skips finished runs and resumes interrupted ones; Ctrl-C or SIGTERM
-checkpoints every run in flight and exits 130. The report
+Re-running the same command skips finished runs and resumes interrupted ones; with the local
+backend, Ctrl-C or SIGTERM checkpoints every run in flight and exits 130. The report
 (report.md, report.json, curves.csv, PNG figures) goes to --out; exit code 1 if any run failed.
 """
 
@@ -49,7 +49,8 @@ def command(
                                       "Repeatable."),
     device: str = typer.Option("cpu", "--device", help="Torch device of the learners: cpu | cuda[:K]."),
     out: Path = typer.Option(None, "--out", help="Output directory for runs and report [default: runs/compare-<UTC>]."),
-    jobs: int = typer.Option(None, "--jobs", help="Worker processes (or Ray tasks in flight) [default: CPU cores]."),
+    jobs: int = typer.Option(None, "--jobs", help="Worker processes; with --backend ray, the CPUs of the Ray "
+                             "instance pfdrl starts (with --address: the cluster's own) [default: CPU cores]."),
     backend: str = typer.Option("local", "--backend", help="local (process pool) | ray."),
     address: str = typer.Option(None, "--address", help="Ray cluster address (auto | HOST:PORT); run directories "
                                 "must then be on storage every node can reach."),

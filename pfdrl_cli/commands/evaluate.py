@@ -55,7 +55,8 @@ def command(
     out: Path | None = typer.Option(
         None,
         "--out",
-        help="Run directory to create. [default: runs/<scenario>-<policy>-s<seed>-<UTC timestamp>]",
+        help="Run directory to create. [default: runs/<scenario>[-u<M>]-<policy>-s<seed>-<UTC timestamp>; for a "
+        "trained RUN: runs/<scenario>-eval-<algo>-s<seed>-<UTC timestamp>]",
     ),
     record: str = typer.Option(
         "all", "--record", help="Slots to log: all, every:K (every K-th episode) or summary."

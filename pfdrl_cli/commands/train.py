@@ -40,7 +40,8 @@ def resolve_scenario(scenario: str | None, users: int | None, uavs: int | None, 
 
 def _command(
     users: int = typer.Option(None, "--users", help="Number of ground users M (30 or 45 pick the paper presets)."),
-    uavs: int = typer.Option(None, "--uavs", help="Number of UAVs N (default: the scenario's; 4 in the paper presets)."),
+    uavs: int = typer.Option(None, "--uavs", help="Number of UAVs N (default: the scenario's; 4 in the paper "
+                             "presets)."),
     scenario: str = typer.Option(None, "--scenario", help="Scenario preset name or .toml path (default paper-30/-45)."),
     config: Path = typer.Option(None, "--config", help="A config.toml (e.g. runs/<run>/config.toml); flags "
                                 "override it."),
