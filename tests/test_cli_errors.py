@@ -289,7 +289,8 @@ def test_a_command_without_its_arguments_shows_its_whole_help_and_exits_2(capsys
     cap = capsys.readouterr()
     assert code == 2 and cap.out == ""
     lines = cap.err.strip().splitlines()
-    assert lines[0] == "Usage: " + " ".join(["pfdrl", *argv]) + (" [OPTIONS] COMMAND [ARGS]..." if not argv else " [OPTIONS] {LOG}")
+    usage = " [OPTIONS] COMMAND [ARGS]..." if not argv else " [OPTIONS] {LOG}"
+    assert lines[0] == "Usage: " + " ".join(["pfdrl", *argv]) + usage
     assert len(lines) > 5 and "pfdrl: error" not in cap.err
     assert (not argv and any(line.strip().startswith("train ") for line in lines)) or "--json" in cap.err
 

@@ -171,6 +171,22 @@ def test_bad_compare_values_exit_2(tmp_path: Path, capsys):
 
 
 @pytest.mark.slow
+def test_ray_tasks_on_a_gpu_ask_for_one_and_run_on_the_one_they_get() -> None:
+    # Without a GPU request Ray hides every GPU from a task, and inside the task the GPU Ray gave
+    # it is cuda:0 whatever its index on the driver's machine (no Ray or GPU needed to check this).
+    from pfdrl_cli.analysis.runner import Task, ray_placement
+
+    def task(**learner: object) -> Task:
+        return Task(cells=(), out="o", resume=False, threads=1, command="", num_envs=1, record="all",
+                    checkpoint_every=0, learner=tuple(sorted({"gamma": 0.9, **learner}.items())))
+
+    cpu = [task(), task()]
+    assert ray_placement(cpu) == ({"num_cpus": 1}, cpu)
+    options, placed = ray_placement([task(device="cuda:3"), task(device="cuda:3")])
+    assert options == {"num_cpus": 1, "num_gpus": 1}
+    assert [dict(t.learner) for t in placed] == [{"device": "cuda", "gamma": 0.9}] * 2
+
+
 def test_tiny_compare_on_a_local_ray_instance(tmp_path: Path, capsys):
     pytest.importorskip("ray")
     out = tmp_path / "ray"

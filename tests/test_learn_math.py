@@ -428,6 +428,22 @@ def test_checkpoints_without_an_encoding_field_load_as_raw() -> None:
     assert StackedMaddpg.from_state_dict(sd).config.obs_encoding == "raw"
 
 
+def test_a_checkpoint_trained_on_a_gpu_opens_on_the_cpu_where_no_gpu_is(monkeypatch: pytest.MonkeyPatch) -> None:
+    import json
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    a = make(seeds=(0,))
+    train(a, 2)
+    sd = a.state_dict()
+    meta = json.loads(sd["meta.config"].numpy().tobytes().decode())
+    meta["config"]["device"] = "cuda:1"  # as a GPU run writes it
+    sd["meta.config"] = torch.frombuffer(bytearray(json.dumps(meta).encode()), dtype=torch.uint8).clone()
+    b = StackedMaddpg.from_state_dict(sd)
+    assert b.device.type == "cpu" and b.config.device == "cpu"
+    assert torch.equal(b.theta.flat, a.theta.flat) and torch.equal(b.mu.flat, a.mu.flat)
+    assert StackedMaddpg.from_state_dict(sd, device="cpu").device.type == "cpu"  # an explicit device as before
+
+
 def test_n_step_transitions_by_hand_with_truncation_and_termination() -> None:
     cfg = LearnerConfig.from_preset("smoke", n_step=3, gamma=0.5, hidden=(8,), shaping="none")
     learner = StackedMaddpg(cfg, OBS_INDEX, S, seeds=(0,))

@@ -129,6 +129,30 @@ def test_bad_values_exit_2_with_one_line_and_create_nothing(tmp_path: Path, caps
     assert not any(out.glob("run*.mcap"))
 
 
+@pytest.mark.parametrize("device", ["cuda:x", "cudax", "cuda:-1", "cuda:01", "cuda:", "gpu"])
+def test_a_device_torch_would_refuse_is_refused_first_with_one_line(tmp_path: Path, capsys, device: str):
+    out = tmp_path / "run"
+    code = main([*SMOKE, "--device", device, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and f"--device: '{device}' is not cpu or cuda[:K]" in err, err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_a_gpu_index_past_the_machines_gpus_is_refused_before_anything_is_written(
+        tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # a machine with two GPUs, as far as
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)  # the check can tell
+    out = tmp_path / "run"
+    for argv in ([*SMOKE, "--device", "cuda:2", "--out", str(out)],
+                 ["compare", "--scenario", "smoke", "--preset", "smoke", "--device", "cuda:7", "--out", str(out)]):
+        code = main(argv)
+        err = capsys.readouterr().err
+        assert code == 2 and "this machine has 2 CUDA GPU(s), cuda:0 to cuda:1" in err, err
+        assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+
 def test_divergence_stops_with_a_clear_message_and_keeps_the_checkpoint(tmp_path: Path, capsys, monkeypatch):
     from pfdrl_cli.learn import StackedMaddpg
 

@@ -21,7 +21,7 @@ import shutil
 import time
 import traceback
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -245,6 +245,21 @@ def _progress(rows: list[dict[str, Any]], total: int, running: int) -> Progress:
     return Progress(done, failed, running, total, rows)
 
 
+def ray_placement(tasks: list[Task]) -> tuple[dict[str, Any], list[Task]]:
+    """Ray's resource request per task, and the tasks as they must run under it.
+
+    A CPU task asks for one CPU. A task on `cuda[:K]` asks for one whole GPU as well: without it
+    Ray hides every GPU from the task (CUDA_VISIBLE_DEVICES=""). Ray picks the GPU and shows the
+    task only that one, as cuda:0, so the device becomes plain "cuda" (cuda:K names a GPU of the
+    driver's machine, which means nothing on the node that runs the task).
+    """
+    device = str(dict(tasks[0].learner).get("device", "cpu")) if tasks else "cpu"
+    if not device.startswith("cuda"):
+        return {"num_cpus": 1}, tasks
+    placed = [replace(t, learner=tuple((k, "cuda" if k == "device" else v) for k, v in t.learner)) for t in tasks]
+    return {"num_cpus": 1, "num_gpus": 1}, placed
+
+
 def _execute_ray(tasks: list[Task], jobs: int, address: str | None, total: int) -> Iterator[Progress]:
     """Each task as a Ray task. Without --address pfdrl starts a private local Ray instance
     (127.0.0.1 only, no dashboard) and shuts it down at the end. Run directories are written
@@ -265,7 +280,8 @@ def _execute_ray(tasks: list[Task], jobs: int, address: str | None, total: int) 
                      configure_logging=False)
             started = True
     try:
-        remote = ray.remote(num_cpus=1)(run_task)
+        options, tasks = ray_placement(tasks)
+        remote = ray.remote(**options)(run_task)
         pending = [remote.remote(t) for t in tasks]
         rows: list[dict[str, Any]] = []
         while pending:

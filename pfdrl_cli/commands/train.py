@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import re
 import signal
 from pathlib import Path
 from typing import Any, Optional
@@ -206,15 +207,19 @@ def _check_record(record: str) -> None:
 
 
 def _check_device(device: str) -> None:
+    """Refuse, before any file is written, a device torch would refuse later (cuda:x, cuda:01) or
+    that this machine lacks (no GPU, or cuda:K with K >= the GPU count)."""
     if device == "cpu":
         return
-    if device.startswith("cuda"):
-        import torch
+    if not re.fullmatch(r"cuda(:(0|[1-9][0-9]*))?", device):
+        raise UsageError(f"--device: '{device}' is not cpu or cuda[:K]")
+    import torch
 
-        if not torch.cuda.is_available():
-            raise UsageError(f"--device {device}: no CUDA GPU is available here (use --device cpu)")
-        return
-    raise UsageError(f"--device: '{device}' is not cpu or cuda[:K]")
+    if not torch.cuda.is_available():
+        raise UsageError(f"--device {device}: no CUDA GPU is available here (use --device cpu)")
+    index, count = int(device.partition(":")[2] or 0), torch.cuda.device_count()
+    if index >= count:
+        raise UsageError(f"--device {device}: this machine has {count} CUDA GPU(s), cuda:0 to cuda:{count - 1}")
 
 
 def _resume_spec(run_dir: Path, episodes: int | None, record: str | None, device: str):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -99,7 +100,7 @@ class LearnerConfig:
             _bad("hidden", self.hidden, "a non-empty list of positive integers")
         if self.batch_size > self.buffer_size:
             _bad("batch_size", self.batch_size, f"<= buffer_size ({self.buffer_size})")
-        if not (self.device == "cpu" or self.device.startswith("cuda") or self.device == "mps"):
+        if not re.fullmatch(r"cpu|mps|cuda(:(0|[1-9][0-9]*))?", self.device):  # what torch.device accepts
             _bad("device", self.device, "cpu, cuda[:K] or mps")
 
     @property
@@ -200,5 +201,5 @@ HELP: dict[str, str] = {
     "shaping": "Learner reward: none (eq 7) | hover (eq 7 + gamma Phi(s') - Phi(s), Phi(s) = the reward of "
                "hovering at s forever; potential-based, so the optimal policy is unchanged).",
     "shield": "Action shield: map (keep moves inside the area, out of safe zones, psi apart) | off (the raw actor).",
-    "device": "Torch device: cpu | cuda[:K].",
+    "device": "Torch device: cpu | cuda[:K] (cpu by default, with --resume too: a run does not keep its device).",
 }

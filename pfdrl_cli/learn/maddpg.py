@@ -571,11 +571,17 @@ class StackedMaddpg:
 
     @classmethod
     def from_state_dict(cls, sd: Mapping[str, Tensor], device: str | None = None) -> StackedMaddpg:
-        """Rebuild a learner (config, sizes, seeds) from a state dict alone and load it."""
+        """Rebuild a learner (config, sizes, seeds) from a state dict alone and load it.
+
+        `device` None: the device it was trained on, or the CPU where that is a GPU this machine lacks
+        (a checkpoint from a GPU machine opens on a laptop)."""
         try:
-            meta = json.loads(sd["meta.config"].numpy().tobytes().decode())
-            cfg_d = {**checkpoint_config(sd), **({} if device is None else {"device": device})}
-            learner = cls(LearnerConfig.from_dict(cfg_d), sd["meta.obs_index"].numpy(), meta["state_dim"],
+            meta = json.loads(sd["meta.config"].cpu().numpy().tobytes().decode())
+            cfg_d = checkpoint_config(sd)
+            if device is None and str(cfg_d.get("device", "cpu")).startswith("cuda") and not torch.cuda.is_available():
+                device = "cpu"
+            cfg_d = {**cfg_d, **({} if device is None else {"device": device})}
+            learner = cls(LearnerConfig.from_dict(cfg_d), sd["meta.obs_index"].cpu().numpy(), meta["state_dim"],
                           sd["meta.seeds"].tolist())
         except (KeyError, ValueError) as e:
             raise DataError(f"not a pfdrl learner checkpoint: {e}") from e
@@ -605,8 +611,8 @@ def greedy_policy(source: StackedMaddpg | Mapping[str, Tensor], run: int = 0
     sd = source.state_dict() if isinstance(source, StackedMaddpg) else source
     try:
         n_layers = 1 + max(int(k[len("actor.eval.w"):]) for k in sd if k.startswith("actor.eval.w"))
-        layers = [(sd[f"actor.eval.w{i}"][run].float().clone(), sd[f"actor.eval.b{i}"][run].float().clone()[:, None, :])
-                  for i in range(n_layers)]
+        layers = [(sd[f"actor.eval.w{i}"][run].float().cpu().clone(),
+                   sd[f"actor.eval.b{i}"][run].float().cpu().clone()[:, None, :]) for i in range(n_layers)]
     except (KeyError, IndexError, ValueError) as e:
         raise DataError(f"no actor for run {run} in this checkpoint: {e}") from e
     N, obs_dim = layers[0][0].shape[:2]
@@ -630,7 +636,7 @@ def checkpoint_config(sd: Mapping[str, Tensor]) -> dict[str, Any]:
     Fields missing from older checkpoints take `LEGACY_DEFAULTS` (what those versions did).
     """
     try:
-        meta = json.loads(sd["meta.config"].numpy().tobytes().decode())
+        meta = json.loads(sd["meta.config"].cpu().numpy().tobytes().decode())
     except (KeyError, ValueError) as e:
         raise DataError(f"not a pfdrl learner checkpoint: {e}") from e
     return {**LEGACY_DEFAULTS, **meta["config"]}
