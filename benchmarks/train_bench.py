@@ -2,6 +2,7 @@
 
     python benchmarks/train_bench.py [--trials 5] [--updates 200]
     python benchmarks/train_bench.py --grid      # time per update for N = 4, 8, 16 x M = 30 .. 500
+    python benchmarks/train_bench.py --step --runs 10 --threads 1   # one batched gradient step, by pass size
 
 At Algorithm 1's cadence (one update per env step, batch 256) on `paper-45` (4 UAVs, 45 users),
 both learners on the same simulator with identical sizes. Prints, in one run: the machine's
@@ -118,10 +119,18 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--scenario", default="paper-45")
     ap.add_argument("--grid", action="store_true", help="time per update over N x M instead")
+    ap.add_argument("--step", action="store_true", help="time one gradient step of --runs stacked runs instead, "
+                    "at the default learner, for each pass size in --passes (alternating blocks), and of one run")
+    ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--passes", default="1,2,5,10", help="runs per pass to compare with --step")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.grid:
         grid(args.trials, args.updates, args.threads)
+        return
+    if args.step:
+        step_by_pass_size(args.scenario, args.runs, [int(k) for k in args.passes.split(",")], args.trials,
+                          args.threads)
         return
     sc = load_scenario(args.scenario)
     env = UavMecEnv(sc, 1, seed=0)
@@ -174,6 +183,50 @@ def grid(trials: int, updates: int, threads: int) -> None:
 
 
 GRID_N, GRID_M = (4, 8, 16), (30, 45, 100, 500)
+
+
+def step_by_pass_size(scenario: str, runs: int, passes: list[int], blocks: int, threads: int) -> None:
+    """One gradient step (`_gradient_step`: sample, targets, losses, gradients, clip, Adam; no soft
+    update or aggregation) of R stacked runs at the default learner (ego inputs, shaping, batch
+    256) for each runs-per-pass value, in alternating blocks of 6 steps (the host's speed drifts,
+    so sequential timings would compare states, not variants); then one run alone. Medians."""
+    sc = load_scenario(scenario)
+    env = UavMecEnv(sc, 1, seed=0)
+    cfg = LearnerConfig.from_preset("cpu", algo="pf-maddpg", warmup_steps=0)
+
+    def learner_of(R: int) -> StackedMaddpg:
+        lr = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=list(range(R)))
+        rng, E, N, S = np.random.default_rng(0), 2000, sc.num_uavs, env.state_dim
+        zero = np.zeros((R, E, N))  # synthetic transitions: any potential will do
+        lr.observe(rng.uniform(-1, 1, (R, E, S)), rng.uniform(-1, 1, (R, E, N, 2)), rng.normal(size=(R, E, N)),
+                   rng.uniform(-1, 1, (R, E, S)), np.zeros((R, E)), hover=zero, next_hover=zero)
+        for _ in range(3):
+            lr._gradient_step()
+        return lr
+
+    def block(lr: StackedMaddpg, per: int = 6) -> float:
+        lr._gradient_step()
+        t0 = time.perf_counter()
+        for _ in range(per):
+            lr._gradient_step()
+        return (time.perf_counter() - t0) / per
+
+    learner = learner_of(runs)
+    times: dict[int, list[float]] = {k: [] for k in passes}
+    for _ in range(max(blocks, 3)):
+        for k in passes:
+            learner.set_runs_per_pass(k)
+            times[k].append(block(learner))
+    one = learner_of(1)
+    t_one = float(np.median([block(one) for _ in range(max(blocks, 3))]))
+    flops = update_flops(learner, cfg.batch_size)
+    print(f"# {scenario}, default learner, R = {runs} runs, {threads} threads, median of {max(blocks, 3)} "
+          f"alternating blocks, load average {os.getloadavg()[0]:.2f}; {flops / 1e6:,.0f} MFLOP of matmuls per step")
+    for k in passes:
+        t = float(np.median(times[k]))
+        print(f"runs per pass {k:3d}: {t * 1e3:8.2f} ms per step, {t / runs * 1e3:6.2f} ms per run, "
+              f"{flops / t / 1e9:5.1f} GFLOP/s")
+    print(f"one run alone:     {t_one * 1e3:8.2f} ms per step, {flops / runs / t_one / 1e9:5.1f} GFLOP/s")
 
 
 def preset_line(preset: str, env: UavMecEnv, trials: int) -> str:

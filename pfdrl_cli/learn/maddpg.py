@@ -654,9 +654,9 @@ def run_passes(runs: int, device: torch.device, runs_per_pass: int | None = None
     At R = 10, paper-45, two passes of five runs took 4-7% less per step than one pass of ten
     on one thread (alone, or beside another training process, in the machine's slower and
     faster states) and the same on two threads; passes of two runs were 7% faster in the slower
-    state but 0-4% slower in the faster one. On an AMD EPYC (Zen 1, 1 MiB L2) passes of 2, 5 and
-    10 runs were within 3% of each other and passes of one run 14% slower (docs/performance.md,
-    session 11). Elsewhere (a GPU wants the largest batches) the default is one pass of all runs.
+    state but 0-4% slower in the faster one. On an AMD EPYC (Zen 1, 1 MiB L2) one pass of 10
+    runs was 2-5% faster than passes of 5 and passes of one run 20% slower (docs/performance.md,
+    session 11: `benchmarks/train_bench.py --step`). Elsewhere (a GPU wants the largest batches) the default is one pass of all runs.
     """
     if runs_per_pass is None:
         runs_per_pass = RUNS_PER_PASS_CPU if device.type == "cpu" else runs
