@@ -188,8 +188,8 @@ GRID_N, GRID_M = (4, 8, 16), (30, 45, 100, 500)
 def step_by_pass_size(scenario: str, runs: int, passes: list[int], blocks: int, threads: int) -> None:
     """One gradient step (`_gradient_step`: sample, targets, losses, gradients, clip, Adam; no soft
     update or aggregation) of R stacked runs at the default learner (ego inputs, shaping, batch
-    256) for each runs-per-pass value, in alternating blocks of 6 steps (the host's speed drifts,
-    so sequential timings would compare states, not variants); then one run alone. Medians."""
+    256) for each runs-per-pass value and for one run alone, in alternating blocks of 6 steps (the
+    host's speed drifts, so sequential timings would compare states, not variants). Medians."""
     sc = load_scenario(scenario)
     env = UavMecEnv(sc, 1, seed=0)
     cfg = LearnerConfig.from_preset("cpu", algo="pf-maddpg", warmup_steps=0)
@@ -211,14 +211,15 @@ def step_by_pass_size(scenario: str, runs: int, passes: list[int], blocks: int, 
             lr._gradient_step()
         return (time.perf_counter() - t0) / per
 
-    learner = learner_of(runs)
+    learner, one = learner_of(runs), learner_of(1)
     times: dict[int, list[float]] = {k: [] for k in passes}
-    for _ in range(max(blocks, 3)):
+    ones: list[float] = []
+    for _ in range(max(blocks, 3)):  # one run alone is a block of its own in each round
         for k in passes:
             learner.set_runs_per_pass(k)
             times[k].append(block(learner))
-    one = learner_of(1)
-    t_one = float(np.median([block(one) for _ in range(max(blocks, 3))]))
+        ones.append(block(one))
+    t_one = float(np.median(ones))
     flops = update_flops(learner, cfg.batch_size)
     print(f"# {scenario}, default learner, R = {runs} runs, {threads} threads, median of {max(blocks, 3)} "
           f"alternating blocks, load average {os.getloadavg()[0]:.2f}; {flops / 1e6:,.0f} MFLOP of matmuls per step")

@@ -152,15 +152,16 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
     if spec.episodes % E:
         raise UsageError(f"--episodes ({spec.episodes}) must be a multiple of --envs ({E})")
     runs = [_Run(i, s, d) for i, (s, d) in enumerate(zip(spec.seeds, spec.run_dirs, strict=True))]
-    env = UavMecEnv(sc, num_envs=R * E, seed=0)  # episode seeds always come from the runs
-    learner = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=list(spec.seeds))
     locks: list[RunLock] = []
     writers = []
     try:
-        # every lock before the resume reads: a busy directory is refused at once, before seconds
-        # of reading a file that its owner is about to replace; a refusal releases the locks taken
+        # every lock first: a busy directory is refused at once, before the replay buffers are
+        # allocated and before seconds of reading a resume file that its owner may be replacing;
+        # a refusal releases the locks taken
         for r in runs:
             locks.append(RunLock(r.run_dir).__enter__())
+        env = UavMecEnv(sc, num_envs=R * E, seed=0)  # episode seeds always come from the runs
+        learner = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=list(spec.seeds))
         env_steps = _resume(learner, runs) if spec.resume else 0
         for r in runs:
             writers.append(RunWriter(

@@ -170,7 +170,6 @@ def test_bad_compare_values_exit_2(tmp_path: Path, capsys):
         assert needle in err and len(err.strip().splitlines()) == 1
 
 
-@pytest.mark.slow
 def test_ray_tasks_on_a_gpu_ask_for_one_and_run_on_the_one_they_get() -> None:
     # Without a GPU request Ray hides every GPU from a task, and inside the task the GPU Ray gave
     # it is cuda:0 whatever its index on the driver's machine (no Ray or GPU needed to check this).
@@ -187,6 +186,7 @@ def test_ray_tasks_on_a_gpu_ask_for_one_and_run_on_the_one_they_get() -> None:
     assert [dict(t.learner) for t in placed] == [{"device": "cuda", "gamma": 0.9}] * 2
 
 
+@pytest.mark.slow
 def test_tiny_compare_on_a_local_ray_instance(tmp_path: Path, capsys):
     pytest.importorskip("ray")
     out = tmp_path / "ray"

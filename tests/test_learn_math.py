@@ -428,10 +428,13 @@ def test_checkpoints_without_an_encoding_field_load_as_raw() -> None:
     assert StackedMaddpg.from_state_dict(sd).config.obs_encoding == "raw"
 
 
-def test_a_checkpoint_trained_on_a_gpu_opens_on_the_cpu_where_no_gpu_is(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("gpus", [0, 1])
+def test_a_checkpoint_trained_on_a_gpu_opens_on_the_cpu_where_that_gpu_is_not(
+        monkeypatch: pytest.MonkeyPatch, gpus: int) -> None:
     import json
 
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: gpus > 0)  # no GPU, or one: cuda:0 only
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: gpus)
     a = make(seeds=(0,))
     train(a, 2)
     sd = a.state_dict()

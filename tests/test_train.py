@@ -85,6 +85,8 @@ def test_resume_keeps_the_runs_record_mode_unless_record_is_given(tmp_path: Path
     assert segment("run.1.mcap") == ("summary", 0)  # was "all": --record's default replaced the run's mode
     assert _train(capsys, "--resume", str(out), "--episodes", "6", "--record", "all")[0] == 0
     assert segment("run.2.mcap") == ("all", 2 * 20)  # 2 episodes of the smoke scenario's 20 slots
+    assert _train(capsys, "--resume", str(out), "--episodes", "8")[0] == 0
+    assert segment("run.3.mcap") == ("all", 2 * 20)  # the mode of the last segment, not of the first
 
 
 def test_out_holding_a_run_is_refused_and_untouched(tmp_path: Path, capsys):
@@ -344,7 +346,6 @@ def test_a_damaged_resume_file_is_refused_with_one_line_and_nothing_is_written(t
     assert {p: p.read_bytes() for d in dirs for p in sorted(d.iterdir())} == before
 
 
-
 def test_a_busy_run_is_refused_before_any_resume_file_is_read_and_the_locks_taken_are_released(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     # Run b of a 2-run batch is held by another trainer. The refusal must come from the lock, before
@@ -358,9 +359,10 @@ def test_a_busy_run_is_refused_before_any_resume_file_is_read_and_the_locks_take
     before = {p: p.read_bytes() for d in dirs for p in sorted(d.iterdir())}
 
     def read_too_early(*args: object) -> None:
-        raise AssertionError("a resume file was read before every run's lock was taken")
+        raise AssertionError("a resume file was read, or a learner built, before every run's lock was taken")
 
     monkeypatch.setattr(training, "_resume", read_too_early)
+    monkeypatch.setattr("pfdrl_cli.learn.StackedMaddpg", read_too_early)  # nor its buffers allocated
     with training.RunLock(dirs[1]):
         with pytest.raises(UsageError, match="another pfdrl process is training into it") as e:
             list(training.train(_batch_spec(dirs, (0, 1), 4, resume=True)))
@@ -368,6 +370,8 @@ def test_a_busy_run_is_refused_before_any_resume_file_is_read_and_the_locks_take
         with training.RunLock(dirs[0]):  # released by the refusal, not held until the process ends
             pass
     assert {p: p.read_bytes() for d in dirs for p in sorted(d.iterdir())} == before
+
+
 def test_hover_shaping_adds_gamma_phi_next_minus_phi_to_the_stored_rewards_only(tmp_path: Path, capsys):
     """`--shaping hover` stores r + gamma Phi(s') - Phi(s) with Phi(s) = hover_reward(s) / (1 - gamma),
     Phi a function of the stored state alone (Ng et al. 1999); the log keeps eq 7's reward."""

@@ -55,7 +55,7 @@ def _command(
                                "(Algorithm 1: one update and aggregation per slot) | smoke (tiny, for CI)."),
     out: Path = typer.Option(None, "--out", help="Run directory (created; refused if it holds another run)."),
     record: str = typer.Option(None, "--record", help="Which episodes' slots to log: all | every:K | summary "
-                               "[default: all; with --resume: the run's own]."),
+                               "[default: all; with --resume: the mode of the run's last segment]."),
     checkpoint_every: int = typer.Option(None, "--checkpoint-every", help="Episodes between checkpoints, 0: at the "
                                          "end only [default: 50]."),
     resume: Path = typer.Option(None, "--resume", help="Continue the run in this directory from its last checkpoint."),
@@ -241,7 +241,7 @@ def _resume_spec(run_dir: Path, episodes: int | None, record: str | None, device
     total = int(train_cfg["episodes"]) if episodes is None else episodes
     return TrainSpec(scenario=log.scenario, learner=learner, episodes=total, seeds=(int(meta["seed"]),),
                      run_dirs=(run_dir,), num_envs=int(train_cfg["num_envs"]),
-                     record=record or str(train_cfg.get("record", "all")),
+                     record=record or str(log.segment_metadata[-1]["config"]["train"].get("record", "all")),
                      checkpoint_every=int(train_cfg["checkpoint_every"]), foxglove=bool(train_cfg["foxglove"]),
                      command=invocation(), preset=str(train_cfg["preset"]), resume=True)
 

@@ -574,11 +574,11 @@ class StackedMaddpg:
         """Rebuild a learner (config, sizes, seeds) from a state dict alone and load it.
 
         `device` None: the device it was trained on, or the CPU where that is a GPU this machine lacks
-        (a checkpoint from a GPU machine opens on a laptop)."""
+        (a checkpoint from a GPU machine opens on a laptop, or on a machine with fewer GPUs)."""
         try:
             meta = json.loads(sd["meta.config"].cpu().numpy().tobytes().decode())
             cfg_d = checkpoint_config(sd)
-            if device is None and str(cfg_d.get("device", "cpu")).startswith("cuda") and not torch.cuda.is_available():
+            if device is None and not _available(str(cfg_d.get("device", "cpu"))):
                 device = "cpu"
             cfg_d = {**cfg_d, **({} if device is None else {"device": device})}
             learner = cls(LearnerConfig.from_dict(cfg_d), sd["meta.obs_index"].cpu().numpy(), meta["state_dim"],
@@ -599,6 +599,16 @@ class StackedMaddpg:
             if t.is_floating_point() and not bool(torch.isfinite(t).all()):
                 return name
         return None
+
+
+def _available(device: str) -> bool:
+    """Whether this machine has `device` (cpu, cuda[:K], mps)."""
+    d = torch.device(device)
+    if d.type == "cuda":
+        return torch.cuda.is_available() and (d.index or 0) < torch.cuda.device_count()
+    if d.type == "mps":
+        return torch.backends.mps.is_available()
+    return True
 
 
 def greedy_policy(source: StackedMaddpg | Mapping[str, Tensor], run: int = 0
@@ -654,9 +664,10 @@ def run_passes(runs: int, device: torch.device, runs_per_pass: int | None = None
     At R = 10, paper-45, two passes of five runs took 4-7% less per step than one pass of ten
     on one thread (alone, or beside another training process, in the machine's slower and
     faster states) and the same on two threads; passes of two runs were 7% faster in the slower
-    state but 0-4% slower in the faster one. On an AMD EPYC (Zen 1, 1 MiB L2) one pass of 10
-    runs was 2-5% faster than passes of 5 and passes of one run 20% slower (docs/performance.md,
-    session 11: `benchmarks/train_bench.py --step`). Elsewhere (a GPU wants the largest batches) the default is one pass of all runs.
+    state but 0-4% slower in the faster one. On an AMD EPYC (Zen 1, 1 MiB L2) passes of 5 and
+    one pass of 10 tied within 5% either way, passes of one run were 12-20% slower
+    (docs/performance.md, session 11: `benchmarks/train_bench.py --step`). Elsewhere (a GPU wants the largest batches)
+    the default is one pass of all runs.
     """
     if runs_per_pass is None:
         runs_per_pass = RUNS_PER_PASS_CPU if device.type == "cpu" else runs

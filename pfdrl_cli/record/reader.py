@@ -142,7 +142,8 @@ class RunLog:
 
     path: Path
     segments: list[Path]
-    metadata: dict[str, Any]
+    metadata: dict[str, Any]  # the first segment's pfdrl.run (the run as it was started)
+    segment_metadata: list[dict[str, Any]]  # each segment's pfdrl.run, in order (a resume's own flags)
     scenario: Scenario
     truncated: bool
     topic_counts: dict[str, int]
@@ -392,10 +393,12 @@ def _scan_segment(path: Path, seg: _Segment, log: dict[str, Any]) -> None:
                     channels[rec.id] = rec
                 elif isinstance(rec, Metadata) and rec.name == S.METADATA_NAME:
                     seg.metadata = dict(rec.metadata)
+                    parsed, seg_sc = _check_metadata(seg.metadata, str(path))
+                    log["segment_metadata"].append(parsed)
                     if sc is None:
-                        log["metadata"], sc = _check_metadata(seg.metadata, str(path))
+                        log["metadata"], sc = parsed, seg_sc
                         log["scenario"] = sc
-                    elif _check_metadata(seg.metadata, str(path))[1] != sc:
+                    elif seg_sc != sc:
                         # one run, one world: mixing scenarios would make replay and verify lie
                         raise DataError(f"{path}: its scenario differs from the run's first segment")
                 elif isinstance(rec, Message):
@@ -501,6 +504,7 @@ def open_log(path: str | Path) -> RunLog:
         "attachments": {},
         "incomplete": {},
         "metadata": None,
+        "segment_metadata": [],
         "scenario": None,
     }
     seg_states = []
@@ -525,6 +529,7 @@ def open_log(path: str | Path) -> RunLog:
         path=p,
         segments=segs,
         metadata=log["metadata"],
+        segment_metadata=log["segment_metadata"],
         scenario=log["scenario"],
         truncated=any(st.truncated for st in seg_states),
         topic_counts=dict(log["counts"]),
