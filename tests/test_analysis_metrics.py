@@ -60,8 +60,9 @@ def test_bootstrap_ci_covers_the_true_mean_about_95_percent_of_the_time():
         x = rng.normal(5.0, 2.0, size=10)
         lo, hi = mt.bootstrap_ci(x, n_resamples=500, seed=i)
         hits += lo <= 5.0 <= hi
-    # percentile bootstrap with n = 10 under-covers a little; it must still be near 95%
-    assert 0.85 <= hits / trials <= 0.99
+    # percentile bootstrap with n = 10 under-covers a little (~91-93% in theory); it must still be
+    # near 95% (measured with these seeds: 0.895)
+    assert 0.88 <= hits / trials <= 0.98
 
 
 def test_probability_of_improvement_and_iqm():
@@ -70,11 +71,21 @@ def test_probability_of_improvement_and_iqm():
     assert mt.iqm(np.array([0.0, 1.0, 2.0, 3.0, 100.0, -100.0, 1.5, 2.5])) == pytest.approx(1.75)
 
 
-def test_gain_ci_brackets_the_point_estimate():
+def test_gain_ci_brackets_the_point_estimate_with_the_width_its_level_implies():
     rng = np.random.default_rng(2)
     new, base = rng.normal(115, 3, 10), rng.normal(100, 3, 10)
     point, lo, hi = mt.gain_ci(new, base)
     assert lo < point < hi
-    assert 0.10 < point < 0.20
+    assert point == pytest.approx(new.mean() / base.mean() - 1.0)
+    # the delta method's standard error of mean(new) / mean(base) - 1 sets the width of a 95%
+    # interval (2 x 1.96 SE); the percentile bootstrap at n = 10 comes out a little narrower
+    ratio = new.mean() / base.mean()
+    se = np.sqrt(new.var(ddof=1) / 10 + ratio**2 * base.var(ddof=1) / 10) / base.mean()
+    assert 0.6 < (hi - lo) / (2 * 1.96 * se) < 1.2
+    _, lo50, hi50 = mt.gain_ci(new, base, confidence=0.5)
+    assert lo < lo50 < point < hi50 < hi and 0.25 < (hi50 - lo50) / (hi - lo) < 0.45  # normal: 0.674 / 1.96
+    # convergence: T_base / T_new - 1 of the mean episodes, 150 / 80 - 1 = 0.875
+    point_c, lo_c, hi_c = mt.gain_ci(np.array([70.0, 80.0, 90.0]), np.array([150.0, 140.0, 160.0]), "convergence")
+    assert point_c == pytest.approx(0.875) and 0.5 < lo_c < point_c < hi_c
     s = mt.summarize(new)
     assert s["n"] == 10 and s["ci_low"] < s["mean"] < s["ci_high"]

@@ -65,15 +65,26 @@ def test_tiny_compare_end_to_end_then_skip_then_from(tmp_path: Path, capsys):
 
 
 def test_batched_seeds_equal_runs_alone(tmp_path: Path, capsys):
-    base = ["compare", "--scenario", "smoke", "--preset", "smoke", "--seeds", "2", "--episodes", "4",
+    # 8 episodes of 20 slots: past the smoke preset's 100-step warm-up, so gradient steps, noisy
+    # actions from each run's own noise stream and aggregations are all in what is compared
+    from pfdrl_cli.record import open_log
+
+    base = ["compare", "--scenario", "smoke", "--preset", "smoke", "--seeds", "2", "--episodes", "8",
             "--algos", "pf-maddpg", "--checkpoint-every", "0", "--jobs", "1", "--no-figures", "--json"]
     assert main([*base, "--batch-runs", "auto", "--out", str(tmp_path / "batched")]) == 0
     assert main([*base, "--batch-runs", "off", "--out", str(tmp_path / "alone")]) == 0
     capsys.readouterr()
+    returns = []
     for s in (0, 1):
-        a = read_results(tmp_path / "batched" / "smoke" / "pf-maddpg" / f"s{s}" / "results.json")
-        b = read_results(tmp_path / "alone" / "smoke" / "pf-maddpg" / f"s{s}" / "results.json")
+        run = Path("smoke") / "pf-maddpg" / f"s{s}"
+        a = read_results(tmp_path / "batched" / run / "results.json")
+        b = read_results(tmp_path / "alone" / run / "results.json")
         np.testing.assert_array_equal(a.returns, b.returns)  # bit-exact on CPU (docs/performance.md)
+        returns.append(a.returns)
+        for kind in ("batched", "alone"):
+            losses = np.array([m["critic_loss"] for m in open_log(tmp_path / kind / run).train_metrics()])
+            assert np.isfinite(losses[-3:]).all() and (losses[-3:] > 0).all()  # the updates ran
+    assert not np.array_equal(returns[0], returns[1])  # two seeds, not one twice
 
 
 def _synthetic(tmp_path: Path, algo: str, seed: int, level: float, t_conv: int, alpha: float | None = None,
@@ -231,10 +242,21 @@ def test_sigterm_stops_compare_at_checkpoints_and_a_rerun_resumes_exactly(tmp_pa
     proc = subprocess.Popen([*cmd, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     runs = [out / "smoke" / a / f"s{s}" for a in ("maddpg", "pf-maddpg") for s in (0, 1)]
-    deadline = time.time() + 120
-    while time.time() < deadline and not all((r / "run.mcap").exists() for r in runs):
-        time.sleep(0.2)
-    time.sleep(2.0)
+
+    def episodes(r: Path) -> int:
+        from pfdrl_cli.errors import PfdrlError
+        from pfdrl_cli.record import open_log
+
+        try:
+            return len(open_log(r).episodes())
+        except PfdrlError:  # not created yet, or nothing readable in it yet
+            return 0
+
+    deadline = time.time() + 180  # every run has logged an episode (not a fixed sleep: the cores are shared)
+    while not all(episodes(r) >= 1 for r in runs):
+        assert proc.poll() is None, proc.stderr.read().decode()[-500:] if proc.stderr else ""
+        assert time.time() < deadline, "the runs logged no episode in 180 s"
+        time.sleep(0.1)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err.decode()

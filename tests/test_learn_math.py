@@ -337,6 +337,43 @@ def test_apf_alpha_stays_in_unit_interval_and_moves() -> None:
     assert np.all((m["alpha"] >= 0) & (m["alpha"] <= 1)) and not np.allclose(m["alpha"], 0.5)
 
 
+def test_apf_alpha_step_is_the_cosine_descent_step_recomputed_by_autograd() -> None:
+    # One update round of apf-maddpg, its alpha step recomputed from the round's own inputs:
+    # alpha_n <- clip(alpha_n - eta * (cos(theta_n - theta_g, dL_actor/dtheta*_n)
+    #                                  + cos(mu_n - mu_g, dL_critic/dmu*_n)) / 2, 0, 1), with the
+    # gradients at the mixed parameters taken by autograd on `_losses` (docs/learners.md, APF).
+    learner = make(seeds=(0, 1), algo="apf-maddpg", alpha_init=0.5, apf_lr=0.05)
+    train(learner, 2)
+    seen = {}
+    adapt = learner._adapt_alpha
+
+    def spy(star_theta, star_mu, g_theta, g_mu, xs):
+        seen.update(alpha=learner.alpha.clone(), theta=learner.theta.flat.detach().clone(),
+                    mu=learner.mu.flat.detach().clone(), star=(star_theta.clone(), star_mu.clone()),
+                    g=(g_theta.clone(), g_mu.clone()), xs=xs)
+        adapt(star_theta, star_mu, g_theta, g_mu, xs)
+
+    learner._adapt_alpha = spy
+    train(learner, 1)
+    ts = nets.Stack(learner.actor_layout, seen["star"][0].clone())
+    ms = nets.Stack(learner.critic_layout, seen["star"][1].clone(), split_first=learner.state_dim)
+    for rows, x in zip(learner._pass_rows, seen["xs"], strict=True):
+        t, m = ts.rows(rows.start, rows.stop), ms.rows(rows.start, rows.stop)
+        critic, actor = learner._losses(t.layers, m, x)
+        grads = torch.autograd.grad(critic.sum() + actor.sum(), t.leaves() + m.leaves())
+        for view, g in zip(t.grad_views + m.grad_views, grads, strict=True):
+            view.copy_(g)
+
+    def cosine(d: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        return (d * g).sum(1) / (d.norm(dim=1) * g.norm(dim=1) + 1e-12)
+
+    g_theta, g_mu = seen["g"]
+    d_alpha = 0.5 * (cosine(seen["theta"] - g_theta, ts.grad) + cosine(seen["mu"] - g_mu, ms.grad))
+    want = (seen["alpha"] - 0.05 * d_alpha.view(2, N)).clamp(0.0, 1.0)
+    torch.testing.assert_close(learner.alpha, want, rtol=0, atol=1e-6)
+    assert not torch.allclose(want, seen["alpha"])  # the step moved alpha
+
+
 def test_metrics_cadence_and_comm_bytes() -> None:
     learner = make(algo="f-maddpg", update_every=4, updates_per_step=2, aggregate_every=2, warmup_steps=8)
     assert learner.maybe_update(4) is None  # warmup
@@ -352,7 +389,10 @@ def test_metrics_cadence_and_comm_bytes() -> None:
 
 def test_per_agent_gradient_clip_matches_clip_grad_norm() -> None:
     learner = make()
-    g = torch.randn(N, learner.actor_layout.row) * torch.tensor([[0.1], [3.0], [10.0]])
+    # row norms ~0.02 (under grad_clip = 0.5: left alone), ~2.4 and ~73 (scaled down to 0.5)
+    g = torch.randn(N, learner.actor_layout.row, generator=torch.Generator().manual_seed(0))
+    g *= torch.tensor([[0.001], [0.1], [3.0]])
+    small = g[0].clone()
     want = []
     for n in range(N):
         p = torch.nn.Parameter(torch.zeros(g.shape[1]))
@@ -361,6 +401,8 @@ def test_per_agent_gradient_clip_matches_clip_grad_norm() -> None:
         want.append(p.grad)
     learner._clip_per_agent(g)
     torch.testing.assert_close(g, torch.stack(want), rtol=1e-6, atol=1e-8)
+    assert float(small.norm()) < 0.5 and torch.equal(g[0], small)  # an unclipped row is untouched
+    torch.testing.assert_close(g[1:].norm(dim=1), torch.full((N - 1,), 0.5), rtol=1e-5, atol=0)
 
 
 @pytest.mark.parametrize("encoding", ["raw", "ego"])

@@ -27,7 +27,15 @@ def greedy_return(policy: Callable[[np.ndarray, np.random.Generator], np.ndarray
 
 
 def test_pf_maddpg_learns_on_smoke() -> None:
-    torch.set_num_threads(min(2, torch.get_num_threads()))
+    before = torch.get_num_threads()  # at most 2 threads here, and the process's count restored after
+    torch.set_num_threads(min(2, before))
+    try:
+        _learns_on_smoke()
+    finally:
+        torch.set_num_threads(before)
+
+
+def _learns_on_smoke() -> None:
     cfg = LearnerConfig.from_preset("smoke", algo="pf-maddpg")
     env = UavMecEnv(SC, num_envs=4, seed=0)
     learner = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=[0])

@@ -479,10 +479,21 @@ def test_vectorised_wire_matches_protobuf(R, N, M, ep0, data):
         assert b == want.SerializeToString()
 
 
-def test_write_summary_is_atomic(tmp_path):
+def test_write_summary_is_atomic(tmp_path, monkeypatch):
     p = write_summary(tmp_path / "r", {"a": np.float64(1.5), "b": np.arange(3)})
     assert json.loads(p.read_text()) == {"a": 1.5, "b": [0, 1, 2]}
     assert sorted(os.listdir(tmp_path / "r")) == ["summary.json"]  # no temp file left behind
+    # a write that fails at the last step (the rename) leaves the old summary whole, and no temp file
+    from pfdrl_cli.errors import RunFailure
+
+    def no_rename(src: object, dst: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", no_rename)
+    with pytest.raises(RunFailure, match="cannot write .*summary.json"):
+        write_summary(tmp_path / "r", {"a": 2.0})
+    assert json.loads(p.read_text()) == {"a": 1.5, "b": [0, 1, 2]}
+    assert sorted(os.listdir(tmp_path / "r")) == ["summary.json"]
 
 
 @settings(max_examples=25, deadline=None)

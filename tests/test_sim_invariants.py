@@ -7,6 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pfdrl_cli.sim import UavMecEnv, load_scenario
+from pfdrl_cli.sim import physics as ph
 
 scenarios = st.builds(
     lambda n, m, cap, het, users_speed: load_scenario(
@@ -19,27 +20,47 @@ scenarios = st.builds(
 
 
 @settings(max_examples=25, deadline=None)
-@given(sc=scenarios, seed=st.integers(0, 2**31), scale=st.floats(0.1, 3.0))
-def test_step_invariants(sc, seed, scale):
+@given(sc=scenarios, seed=st.integers(0, 2**31), scale=st.floats(0.1, 3.0), steer=st.sampled_from(["random", "seek"]))
+def test_step_invariants(sc, seed, scale, steer):
+    """`seek` flies every UAV at full speed toward its nearest obstacle (or, without obstacles,
+    toward UAV 0), so 6e refusals and 6b proximity happen within the 12 slots; `random` draws
+    Gaussian actions of any size (the unit-disc clip and the walls)."""
     E = 3
     env = UavMecEnv(sc, num_envs=E, seed=seed)
     env.reset()
     rng = np.random.default_rng(seed)
     ob = np.asarray(sc.obstacles).reshape(-1, 3)
+    fired = np.zeros(4, dtype=bool)
     for _ in range(sc.episode_slots):
-        old = env.uav_xy.copy()
+        old, old_users = env.uav_xy.copy(), env.user_xy.copy()
         a = rng.normal(size=(E, sc.num_uavs, 2)) * scale
+        if steer == "seek":
+            if len(ob):
+                d_ob = np.linalg.norm(old[:, :, None, :] - ob[None, None, :, :2], axis=-1)
+                goal = ob[d_ob.argmin(-1), :2]  # [E, N, 2]
+            else:
+                goal = np.broadcast_to(old[:, :1], old.shape)
+            a = (goal - old) / np.maximum(np.linalg.norm(goal - old, axis=-1, keepdims=True), 1e-9) + 0.1 * a
         obs, r, done, info = env.step(a)
         xy, users = env.uav_xy, env.user_xy
+        flags = info["violation_flags"]
+        fired |= flags.any(axis=(0, 1))
         # 6c-6d: never outside the area
         assert (xy >= 0).all() and (xy <= sc.area_m).all()
         assert (users >= 0).all() and (users <= sc.area_m).all()
-        # 6e: never inside an obstacle's safe zone
+        # 6e: never inside an obstacle's safe zone; a refused move leaves the UAV where it was
         if len(ob):
             d = np.sqrt(((xy[:, :, None, :] - ob[None, None, :, :2]) ** 2).sum(-1))
             assert (d >= ob[:, 2] + sc.phi_m - 1e-9).all()
+            refused = flags[..., ph.C_6E_OBSTACLE]
+            assert np.array_equal(xy[refused], old[refused])
+        # 6b: flagged exactly where another UAV is closer than psi after the moves
+        gap = np.linalg.norm(xy[:, :, None, :] - xy[:, None, :, :], axis=-1)
+        gap[:, np.arange(sc.num_uavs), np.arange(sc.num_uavs)] = np.inf
+        assert np.array_equal(flags[..., ph.C_6B_UAV_DISTANCE], (gap < sc.psi_m).any(-1))
         # speeds: UAV <= v_max, users <= their max
         assert (np.linalg.norm(xy - old, axis=-1) <= sc.uav_speed_max_mps * sc.slot_s + 1e-9).all()
+        assert (np.linalg.norm(users - old_users, axis=-1) <= sc.user_speed_max_mps * sc.slot_s + 1e-9).all()
         # association: capacity and exclusivity, everyone servable is served
         served = info["served"]
         for e in range(E):
@@ -49,9 +70,11 @@ def test_step_invariants(sc, seed, scale):
         assert (info["rate_bps"] >= 0).all() and (info["rate_bps"] <= sc.rate_max_bps + 1e-6).all()
         energy = info["energy_flight_j"] + info["energy_compute_j"]
         assert (energy <= sc.energy_max_j + 1e-9).all()
-        assert ((0 <= info["violations"]) & (info["violations"] <= 4)).all()
+        assert np.array_equal(info["violations"], flags.sum(-1))
         assert obs.min() >= -1 - 1e-12 and obs.max() <= 1 + 1e-12
         assert np.isfinite(r).all()
+    if steer == "seek" and len(ob) and sc.num_uavs <= 4:  # from the corners, 81 m or less to an obstacle's zone
+        assert fired[ph.C_6E_OBSTACLE], "seeking UAVs never reached an obstacle's safe zone: the 6e checks were idle"
 
 
 def _rollout(sc, E, seed, actions):

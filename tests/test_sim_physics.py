@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from pfdrl_cli.errors import UsageError
 from pfdrl_cli.sim import UavMecEnv, load_scenario
 from pfdrl_cli.sim import physics as ph
 
@@ -125,6 +126,17 @@ def test_uav_min_distance_violation_counts_both(sc):
     assert not flags[0, 2:].any()
 
 
+def test_a_free_10_m_move_costs_eq4s_482_5_j_and_hovering_costs_no_flight_energy():
+    # eq 4: E^f = 0.5 M t v^2 = 0.5 * 9.65 kg * 1 s * (10 m / 1 s)^2 = 482.5 J
+    sc = load_scenario("paper-30")
+    uav = np.array([[[100.0, 100.0], [0.0, 0.0], [200.0, 0.0], [0.0, 200.0]]])  # far from obstacles and walls
+    new, flags = ph.move_uavs(uav, np.array([[[0.6, 0.8], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]]), sc)
+    np.testing.assert_allclose(new[0, 0], [106.0, 108.0])  # |a| = 1: the full 10 m of a slot
+    assert not flags.any()
+    moved = np.hypot(*(new - uav).transpose(2, 0, 1))
+    np.testing.assert_allclose(ph.flight_energy_j(moved, sc)[0], [482.5, 0.0, 0.0, 0.0], rtol=1e-12)
+
+
 def test_step_reward_equals_eq7_recomputed_and_penalty_counted():
     sc = load_scenario("paper-30")
     env = UavMecEnv(sc, num_envs=3, seed=5)
@@ -132,7 +144,14 @@ def test_step_reward_equals_eq7_recomputed_and_penalty_counted():
     rng = np.random.default_rng(0)
     for _ in range(30):
         a = rng.uniform(-1.5, 1.5, size=(3, 4, 2))
+        old = env.uav_xy.copy()
         _, r, _, info = env.step(a)
+        # the energies are eqs 4-5 of this slot's own motion and rates, not just any numbers
+        moved_m = np.hypot(env.uav_xy[..., 0] - old[..., 0], env.uav_xy[..., 1] - old[..., 1])
+        v = moved_m / sc.slot_s
+        np.testing.assert_allclose(info["energy_flight_j"], 0.5 * sc.uav_mass_kg * sc.slot_s * v**2)
+        np.testing.assert_allclose(info["energy_compute_j"],
+                                   sc.gamma_c * sc.cycles_per_bit * info["rate_bps"] * sc.cpu_hz**2)
         energy = info["energy_flight_j"] + info["energy_compute_j"]
         expect = np.mean(info["rate_bps"] / sc.rate_max_bps - energy / sc.energy_max_j, axis=1, keepdims=True)
         np.testing.assert_allclose(r, expect - sc.penalty * info["violations"])
@@ -221,7 +240,7 @@ def test_start_inset_moves_the_corners_inward():
     sc = load_scenario("paper-30", uav_start_inset_m=15.0)
     np.testing.assert_allclose(ph.initial_uav_xy(sc), [[15, 15], [185, 15], [15, 185], [185, 185]])
     np.testing.assert_allclose(ph.initial_uav_xy(load_scenario("paper-30"))[3], [200, 200])  # default: the corner
-    with pytest.raises(Exception, match="uav_start_inset_m"):
+    with pytest.raises(UsageError, match="uav_start_inset_m"):
         load_scenario("paper-30", uav_start_inset_m=100.0)
 
 
@@ -230,5 +249,5 @@ def test_extra_uavs_never_share_a_corner_and_starts_closer_than_psi_are_refused(
         xy = ph.initial_uav_xy(load_scenario("paper-30", num_uavs=n, obstacles=[]))
         d = np.sqrt(((xy[:, None] - xy[None]) ** 2).sum(-1)) + np.diag(np.full(n, np.inf))
         assert d.min() >= 40.0, n
-    with pytest.raises(Exception, match="closer than psi_m"):
+    with pytest.raises(UsageError, match="closer than psi_m"):
         load_scenario("paper-30", num_uavs=12, obstacles=[], psi_m=70.0)  # 2 per edge: 66.7 m

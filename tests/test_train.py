@@ -54,14 +54,19 @@ def test_same_seed_same_curve_different_seed_differs(tmp_path: Path, capsys):
 
 
 def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path: Path, capsys):
+    from safetensors import safe_open
+
     full, part = tmp_path / "full", tmp_path / "part"
-    assert _train(capsys, "--episodes", "8", "--checkpoint-every", "4", "--out", str(full))[0] == 0
-    assert _train(capsys, "--episodes", "4", "--checkpoint-every", "4", "--out", str(part))[0] == 0
-    code, res = _train(capsys, "--resume", str(part), "--episodes", "8")
-    assert code == 0 and res["episodes"] == 8
+    assert _train(capsys, "--episodes", "12", "--checkpoint-every", "4", "--out", str(full))[0] == 0
+    assert _train(capsys, "--episodes", "8", "--checkpoint-every", "4", "--out", str(part))[0] == 0
+    with safe_open(str(part / "resume.safetensors"), framework="pt") as f:  # past the 100-step warm-up:
+        assert int(f.get_tensor("counter.updates")) > 0  # the checkpoint holds trained networks
+        assert any(k.startswith("adam.") for k in f.keys())  # and Adam's moments
+    code, res = _train(capsys, "--resume", str(part), "--episodes", "12")
+    assert code == 0 and res["episodes"] == 12
     assert sorted(p.name for p in part.glob("run*.mcap")) == ["run.1.mcap", "run.mcap"]
     log = open_log(part)
-    assert [e["episode"] for e in log.episodes()] == list(range(8))
+    assert [e["episode"] for e in log.episodes()] == list(range(12))
     # the replay buffer, networks, optimiser and RNG states are all restored: bit-identical
     assert np.array_equal(_returns(full), _returns(part))
 
@@ -182,10 +187,21 @@ def test_sigterm_finishes_the_episode_checkpoints_and_resumes(tmp_path: Path):
     cmd = [sys.executable, "-m", "pfdrl_cli.cli", *SMOKE, "--episodes", "400", "--checkpoint-every", "0",
            "--out", str(out), "--json"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
-    deadline = time.time() + 60
-    while time.time() < deadline and not (out / "run.mcap").exists():
-        time.sleep(0.2)
-    time.sleep(3.0)
+
+    def episodes() -> int:
+        from pfdrl_cli.errors import PfdrlError
+        from pfdrl_cli.record import open_log
+
+        try:
+            return len(open_log(out).episodes())
+        except PfdrlError:  # not created yet, or nothing readable in it yet
+            return 0
+
+    deadline = time.time() + 120  # an episode is logged (not a fixed sleep: the cores are shared)
+    while episodes() < 1:
+        assert proc.poll() is None, proc.stderr.read().decode()[-500:] if proc.stderr else ""
+        assert time.time() < deadline, "no episode logged in 120 s"
+        time.sleep(0.1)
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 0, stderr.decode()
