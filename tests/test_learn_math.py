@@ -221,11 +221,13 @@ def test_fedavg_equals_the_weighted_sum_by_hand() -> None:
 def test_target_update_follows_eqs_12_13_and_algorithm_1() -> None:
     tau, alpha = 0.01, 0.7
     for algo, personalize in (("maddpg", "target"), ("f-maddpg", "target"), ("pf-maddpg", "target"),
-                              ("pf-maddpg", "eval")):
-        learner = make(algo=algo, personalize=personalize, alpha=alpha, tau=tau)
+                              ("pf-maddpg", "eval"), ("apf-maddpg", "target")):
+        learner = make(algo=algo, personalize=personalize, alpha=alpha, tau=tau, apf_lr=0.05)
         train(learner, 3)
         theta, mu = learner.theta.flat.detach().clone(), learner.mu.flat.detach().clone()
         theta_t, mu_t = learner.theta_target.clone(), learner.mu_target.clone()
+        # apf-maddpg: each agent's own alpha_n as it was before this round's alpha step
+        a = learner.alpha.clone().reshape(-1, 1) if algo == "apf-maddpg" else alpha
         _, x = sample(learner)
         learner._targets_and_aggregation(True, [x])
         g_theta, g_mu = theta.mean(0, keepdim=True), mu.mean(0, keepdim=True)
@@ -234,12 +236,14 @@ def test_target_update_follows_eqs_12_13_and_algorithm_1() -> None:
         elif algo == "f-maddpg":
             src_theta, src_mu, eval_theta = g_theta.expand_as(theta), g_mu.expand_as(mu), g_theta.expand_as(theta)
         else:
-            star_theta, star_mu = alpha * theta + (1 - alpha) * g_theta, alpha * mu + (1 - alpha) * g_mu
+            star_theta, star_mu = a * theta + (1 - a) * g_theta, a * mu + (1 - a) * g_mu
             src_theta, src_mu = star_theta, star_mu
             eval_theta = theta if personalize == "target" else star_theta
         torch.testing.assert_close(learner.theta_target, tau * src_theta + (1 - tau) * theta_t, rtol=1e-6, atol=1e-7)
         torch.testing.assert_close(learner.mu_target, tau * src_mu + (1 - tau) * mu_t, rtol=1e-6, atol=1e-7)
         torch.testing.assert_close(learner.theta.flat.detach(), eval_theta, rtol=1e-6, atol=1e-7)
+        if algo == "apf-maddpg":
+            assert not torch.equal(learner.alpha.reshape(-1, 1), a)  # its step came after the mix
 
 
 def same(a: StackedMaddpg, b: StackedMaddpg) -> bool:
