@@ -54,6 +54,8 @@ def main() -> None:
     ap.add_argument("--resume-from", type=Path, default=None, help=argparse.SUPPRESS)  # the child process
     ap.add_argument("--train-from", type=Path, default=None, help=argparse.SUPPRESS)  # the other child
     args = ap.parse_args()
+    if args.train_episodes == 1:  # the peak is read over the episodes after the first
+        ap.error("--train-episodes must be 0 (skip the training child) or >= 2")
     torch.set_num_threads(1)
     sc = load_scenario(args.scenario)
     env = UavMecEnv(sc, num_envs=1, seed=0)

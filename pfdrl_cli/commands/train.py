@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-import re
 import signal
 from pathlib import Path
 from typing import Any, Optional
@@ -211,7 +210,9 @@ def _check_device(device: str) -> None:
     that this machine lacks (no GPU, or cuda:K with K >= the GPU count)."""
     if device == "cpu":
         return
-    if not re.fullmatch(r"cuda(:(0|[1-9][0-9]*))?", device):
+    from pfdrl_cli.learn.config import CUDA_DEVICE
+
+    if not CUDA_DEVICE.fullmatch(device):
         raise UsageError(f"--device: '{device}' is not cpu or cuda[:K]")
     import torch
 

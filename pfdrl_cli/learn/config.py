@@ -22,6 +22,8 @@ SHIELDS = ("map", "off")  # mirrors pfdrl_cli.sim.shield.SHIELDS (no sim import 
 INITS = ("shared", "independent")
 ENCODINGS = ("raw", "ego")  # mirrors pfdrl_cli.learn.encoding.ENCODINGS (no torch import here)
 SHAPINGS = ("none", "hover")
+# what torch.device accepts for a CUDA GPU (no "cuda:x", "cuda:01"); also the CLI's --device check
+CUDA_DEVICE = re.compile(r"cuda(:(0|[1-9][0-9]*))?")
 
 
 @dataclass(frozen=True)
@@ -100,7 +102,7 @@ class LearnerConfig:
             _bad("hidden", self.hidden, "a non-empty list of positive integers")
         if self.batch_size > self.buffer_size:
             _bad("batch_size", self.batch_size, f"<= buffer_size ({self.buffer_size})")
-        if not re.fullmatch(r"cpu|mps|cuda(:(0|[1-9][0-9]*))?", self.device):  # what torch.device accepts
+        if self.device not in ("cpu", "mps") and not CUDA_DEVICE.fullmatch(self.device):
             _bad("device", self.device, "cpu, cuda[:K] or mps")
 
     @property

@@ -666,8 +666,8 @@ def run_passes(runs: int, device: torch.device, runs_per_pass: int | None = None
     faster states) and the same on two threads; passes of two runs were 7% faster in the slower
     state but 0-4% slower in the faster one. On an AMD EPYC (Zen 1, 1 MiB L2) passes of 5 and
     one pass of 10 tied within 5% either way, passes of one run were 12-20% slower
-    (docs/performance.md, session 11: `benchmarks/train_bench.py --step`). Elsewhere (a GPU wants the largest batches)
-    the default is one pass of all runs.
+    (docs/performance.md, session 11: `benchmarks/train_bench.py --step`). Elsewhere (a GPU
+    wants the largest batches) the default is one pass of all runs.
     """
     if runs_per_pass is None:
         runs_per_pass = RUNS_PER_PASS_CPU if device.type == "cpu" else runs
