@@ -1,9 +1,9 @@
 """The experiment grid of `pfdrl compare`: cells (one run each), their directories and result files.
 
-A cell is one ordinary training run: scenario x algorithm (x alpha for pf-maddpg) x seed. Its run
-directory is `<out>/<scenario>/<label>/s<seed>` and holds the usual run.mcap, summary.json and
-resume.safetensors plus `results.json`: the compact per-episode results from which the whole
-report can be rebuilt without the MCAP logs.
+A cell is one ordinary training run: scenario x algorithm (x alpha for pf-maddpg, x aggregation
+period for the federated algorithms) x seed. Its run directory is `<out>/<scenario>/<label>/s<seed>`
+and holds the usual run.mcap, summary.json and resume.safetensors plus `results.json`: the compact
+per-episode results from which the whole report can be rebuilt without the MCAP logs.
 """
 
 from __future__ import annotations
@@ -36,10 +36,13 @@ class Cell:
     seed: int
     episodes: int
     preset: str
+    aggregate_every: int | None = None  # update rounds per federated round; None: the learner's (--learner or preset)
 
     @property
     def label(self) -> str:
-        return f"{self.algo}-a{self.alpha:g}" if self.alpha is not None else self.algo
+        """`pf-maddpg`, `pf-maddpg-a0.5`, `f-maddpg-agg16`, `pf-maddpg-a0.5-agg16`."""
+        label = f"{self.algo}-a{self.alpha:g}" if self.alpha is not None else self.algo
+        return label if self.aggregate_every is None else f"{label}-agg{self.aggregate_every}"
 
     def run_dir(self, out: Path) -> Path:
         """<out>/<scenario label>/<label>/s<seed>, each a safe name, so it stays under `out`."""
@@ -47,21 +50,26 @@ class Cell:
 
     def group_key(self) -> tuple[Any, ...]:
         """Cells that differ only in seed can train as one batched learner."""
-        return (self.scenario, self.users, self.heterogeneity, self.algo, self.alpha, self.episodes, self.preset)
+        return (self.scenario, self.users, self.heterogeneity, self.algo, self.alpha, self.episodes, self.preset,
+                self.aggregate_every)
 
 
 def expand_grid(*, scenarios: list[tuple[str, str, int | None, float | None]], algos: list[str], seeds: list[int],
-                alphas: list[float] | None, episodes: int, preset: str) -> list[Cell]:
+                alphas: list[float] | None, episodes: int, preset: str,
+                aggregate_every: list[int] | None = None) -> list[Cell]:
     """scenarios: (scenario, label, users, heterogeneity). Alphas multiply the algorithms that mix
-    with a fixed alpha (pf-maddpg)."""
+    with a fixed alpha (pf-maddpg); aggregation periods the federated ones (not MADDPG)."""
     cells = []
     for sc, label, users, het in scenarios:
         for algo in algos:
-            # the registry says which algorithms mix with a fixed alpha
-            algo_alphas: list[float | None] = list(alphas) if alphas and algorithm(algo).sweeps_alpha else [None]
+            # the registry says which algorithms mix with a fixed alpha and which communicate
+            entry = algorithm(algo)
+            algo_alphas: list[float | None] = list(alphas) if alphas and entry.sweeps_alpha else [None]
+            periods: list[int | None] = list(aggregate_every) if aggregate_every and entry.federated else [None]
             for alpha in algo_alphas:
-                for seed in seeds:
-                    cells.append(Cell(sc, label, users, het, algo, alpha, seed, episodes, preset))
+                for period in periods:
+                    for seed in seeds:
+                        cells.append(Cell(sc, label, users, het, algo, alpha, seed, episodes, preset, period))
     return cells
 
 
@@ -87,6 +95,13 @@ def local_returns(log: Any) -> np.ndarray | None:
         energy = st["energy_flight_j"].astype(np.float64) + st["energy_compute_j"]
         out[i] = ph.reward(st["rate_bps"].astype(np.float64), energy, st["violations"], sc).sum(axis=0)
     return out
+
+
+def comm_per_episode(episodes: list[dict[str, Any]], metrics: list[dict[str, Any]]) -> list[int]:
+    """[T] federated bytes (up and down, all agents) of each training episode, from the /pfdrl/train
+    rows (`RunLog.train_metrics()`); 0 for an episode without a row (inside the warm-up)."""
+    by_episode = {int(m["episode"]): int(round(float(m.get("comm_bytes", 0.0)))) for m in metrics}
+    return [by_episode.get(int(e["episode"]), 0) for e in episodes]
 
 
 def write_results(run_dir: Path, cell: Cell, episodes: list[dict[str, Any]], wall_s: float,
@@ -133,6 +148,22 @@ class RunResult:
     warmup_episodes: int = 0  # leading training episodes fully inside the learner's warm-up (`_warmup_episodes`)
     eval_episode: np.ndarray | None = None  # [K] training episode of each greedy evaluation, when logged
     eval_return: np.ndarray | None = None  # [K, W, N] per-UAV return on each of the W held-out worlds
+    comm_bytes: np.ndarray | None = None  # [T] federated bytes per training episode, when recorded
+    scenario: dict[str, Any] | None = None  # the run's scenario (`Scenario.to_dict()`), when recorded
+    learner: dict[str, Any] | None = None  # the run's learner config table, when recorded
+
+    @property
+    def aggregate_every(self) -> int | None:
+        """Update rounds per federated round: the cell's sweep value, else the run's learner config's."""
+        if self.cell.aggregate_every is not None:
+            return self.cell.aggregate_every
+        v = (self.learner or {}).get("aggregate_every")
+        return v if isinstance(v, int) and not isinstance(v, bool) else None
+
+    @property
+    def comm_total_bytes(self) -> float | None:
+        """The run's federated bytes, up and down, all agents (None: not recorded)."""
+        return None if self.comm_bytes is None else float(self.comm_bytes.sum())
 
     @property
     def curve(self) -> np.ndarray:
@@ -159,7 +190,10 @@ def read_results(path: Path) -> RunResult:
                         alpha_trace=np.asarray(d["alpha"], dtype=np.float64) if d.get("alpha") else None,
                         local_return=(np.asarray(d["local_return"], dtype=np.float64)
                                       if d.get("local_return") else None),
-                        warmup_episodes=_warmup_episodes(d, cell), eval_episode=eval_episode, eval_return=eval_return)
+                        warmup_episodes=_warmup_episodes(d, cell), eval_episode=eval_episode, eval_return=eval_return,
+                        comm_bytes=_counts(d["comm_bytes"], "comm_bytes") if d.get("comm_bytes") is not None else None,
+                        scenario=d["scenario"] if isinstance(d.get("scenario"), dict) else None,
+                        learner=d["learner"] if isinstance(d.get("learner"), dict) else None)
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise DataError(f"{path}: not a pfdrl results file ({type(e).__name__}: {e})") from None
     if returns.ndim != 2 or len(returns) == 0:
@@ -174,11 +208,11 @@ def read_results(path: Path) -> RunResult:
     return res
 
 
-def _counts(value: Any) -> np.ndarray:
-    """Integer counts as int64; a fraction or NaN is refused (a cast would truncate it silently)."""
+def _counts(value: Any, name: str = "violations") -> np.ndarray:
+    """Integer counts as int64; a fraction, a negative or NaN is refused (a cast would truncate it silently)."""
     a = np.asarray(value, dtype=np.float64)
-    if not (np.isfinite(a).all() and (a == np.round(a)).all()):
-        raise ValueError("violations must be whole counts")
+    if not (np.isfinite(a).all() and (a == np.round(a)).all() and (a >= 0).all()):
+        raise ValueError(f"{name} must be whole counts")
     return a.astype(np.int64)
 
 
@@ -187,6 +221,7 @@ def _counts(value: Any) -> np.ndarray:
 _CELL_KINDS: dict[str, tuple[type, ...]] = {
     "scenario": (str,), "scenario_label": (str,), "users": (int, type(None)), "heterogeneity": (int, float, type(None)),
     "algo": (str,), "alpha": (int, float, type(None)), "seed": (int,), "episodes": (int,), "preset": (str,),
+    "aggregate_every": (int, type(None)),
 }
 
 
@@ -196,12 +231,14 @@ def _check_results(res: RunResult, path: Path) -> None:
         v = getattr(res.cell, name)
         if isinstance(v, bool) or not isinstance(v, kinds) or (isinstance(v, float) and not np.isfinite(v)):
             raise DataError(f"{path}: not a pfdrl results file (cell.{name} is {v!r})")
-    if res.cell.seed < 0 or res.cell.episodes < 1:
-        raise DataError(f"{path}: not a pfdrl results file (cell seed {res.cell.seed}, episodes {res.cell.episodes})")
+    if res.cell.seed < 0 or res.cell.episodes < 1 or (res.cell.aggregate_every or 1) < 1:
+        raise DataError(f"{path}: not a pfdrl results file (cell seed {res.cell.seed}, episodes {res.cell.episodes}, "
+                        f"aggregate_every {res.cell.aggregate_every})")
     T, N = res.returns.shape
     arrays = {"return": (res.returns, (T, N)), "avg_rate_bps": (res.avg_rate_bps, (T,)),
               "energy_j": (res.energy_j, (T, N)), "violations": (res.violations, (T, N)),
               "alpha": (res.alpha_trace, (-1, N)), "local_return": (res.local_return, (T, N)),
+              "comm_bytes": (res.comm_bytes, (T,)),
               "eval_return": (res.eval_return, None)}  # alpha: one row per train metric logged (-1: any)
     for name, (a, shape) in arrays.items():
         if a is None:

@@ -184,14 +184,80 @@ def _converged(st: dict[str, Any]) -> int:
 
 
 def _sweep_alpha(label: str, st: dict[str, Any], labels: list[str]) -> float | None:
-    """The alpha of a pf-maddpg group in an alpha sweep; plain `pf-maddpg` runs used the default."""
-    if label.startswith("pf-maddpg-a"):
+    """The alpha of a pf-maddpg group in an alpha sweep; plain `pf-maddpg` runs used the default.
+    Groups of an aggregation-period sweep (`-agg<P>`) are not part of it."""
+    swept = [lb for lb in labels if lb.startswith("pf-maddpg-a") and "-agg" not in lb]
+    if "-agg" in label:
+        return None
+    if label in swept:
         return float(st["alpha"])
-    if label == "pf-maddpg" and any(lb.startswith("pf-maddpg-a") for lb in labels) and "pf-maddpg-a0.7" not in labels:
+    if label == "pf-maddpg" and swept and "pf-maddpg-a0.7" not in labels:
         from pfdrl_cli.learn.config import LearnerConfig
 
         return LearnerConfig().alpha
     return None
+
+
+def scenario_context(runs: list[RunResult]) -> dict[str, Any] | None:
+    """What the study sets the gains against, for a scenario whose results store it: its
+    heterogeneity knob, the nearest heuristic's mean return on the greedy evaluation's worlds (the
+    first W standard evaluation worlds, as `pfdrl scenarios --headroom` plays them) and eq 7's
+    analytic upper bound; headroom = 1 - nearest / bound, the share of the ceiling the heuristic
+    leaves. None when the results hold no scenario (files written by pfdrl < 0.2)."""
+    from pfdrl_cli.analysis.headroom import baseline_returns, upper_bound
+    from pfdrl_cli.rollout import DEFAULT_EVAL_WORLDS
+    from pfdrl_cli.sim.scenario import scenario_from_dict
+
+    first = next((r for r in runs if r.scenario is not None), None)
+    if first is None:
+        return None
+    sc = scenario_from_dict(first.scenario, source=str(first.path))  # type: ignore[arg-type]
+    worlds = first.eval_return.shape[1] if first.eval_return is not None else DEFAULT_EVAL_WORLDS
+    nearest, bound = float(baseline_returns(sc, "nearest", worlds).mean()), upper_bound(sc)
+    return {"heterogeneity": float(sc.heterogeneity), "worlds": int(worlds), "nearest": nearest,
+            "upper_bound": bound, "nearest_fraction": nearest / bound, "headroom": 1.0 - nearest / bound}
+
+
+def _vs_nearest(stats: dict[str, Any], nearest: float) -> dict[str, Any]:
+    """Each group's greedy average return against the nearest heuristic's on the same worlds: the gain
+    of the mean over seeds, its 95% bootstrap CI (over seeds; nearest is one fixed number) and how
+    many seeds end above it."""
+    out = {}
+    for label, st in stats.items():
+        fr, per_seed = st["final_return"], np.array(st["final_return_per_seed"])
+        out[label] = {"return_gain": mt.return_gain(fr["mean"], nearest),
+                      "return_gain_ci": [mt.return_gain(fr["ci_low"], nearest), mt.return_gain(fr["ci_high"], nearest)],
+                      "seeds_above": int((per_seed > nearest).sum()), "seeds": int(len(per_seed))}
+    return out
+
+
+def _communication(groups: dict[str, list[RunResult]], stats: dict[str, Any]) -> dict[str, Any]:
+    """Return against federated bytes (the price of federation): per group its aggregation period,
+    the mean bytes up and down of a run (all agents) and its average return; empty unless some
+    federated group recorded its bytes."""
+    rows = {}
+    for label, runs in groups.items():
+        totals = [t for r in runs if (t := r.comm_total_bytes) is not None]
+        if len(totals) < len(runs):
+            continue
+        rows[label] = {"algo": runs[0].cell.algo, "aggregate_every": runs[0].aggregate_every,
+                       "comm_bytes": float(np.mean(totals)), "final_return": stats[label]["final_return"]}
+    return rows if any(r["comm_bytes"] > 0 for r in rows.values()) else {}
+
+
+def _study(scenarios: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per scenario with a Table 1 and a context: the proposed algorithm's gains against each
+    baseline next to the scenario's heterogeneity and headroom (what the study's figures plot)."""
+    rows = []
+    for label, s in scenarios.items():
+        if s["context"] is None or not s["table1"]:
+            continue
+        rows.append({"scenario": label, "pf_label": s["pf_label"], "heterogeneity": s["context"]["heterogeneity"],
+                     "headroom": s["context"]["headroom"], "nearest_fraction": s["context"]["nearest_fraction"],
+                     "vs": {base: {"return_gain": p["return_gain"], "return_gain_ci": p["return_gain_ci"]}
+                            for base, p in s["table1"].items()},
+                     "vs_nearest": (s["vs_nearest"] or {}).get(s["pf_label"])})
+    return rows
 
 
 def build_report(results: list[RunResult], convergence: str = "relative") -> dict[str, Any]:
@@ -225,6 +291,7 @@ def build_report(results: list[RunResult], convergence: str = "relative") -> dic
         alpha_sweep = {str(a): {**stats[lb]["final_return"], "label": lb} for lb, a in sweep_alphas.items()
                        if a is not None}
         users = results_users(groups)
+        context = scenario_context([r for runs in groups.values() for r in runs])
         scenarios[sc_label] = {
             "users": users,
             "pf_label": pf,
@@ -237,8 +304,12 @@ def build_report(results: list[RunResult], convergence: str = "relative") -> dic
             "alpha_sweep": alpha_sweep,
             "vs_maddpg": vs_maddpg,
             "paper_table1": ref["table1"].get(str(users)) if users is not None else None,
+            "context": context,
+            # only the greedy curve plays the worlds nearest plays, without noise
+            "vs_nearest": _vs_nearest(stats, context["nearest"]) if context and curve == "greedy" else None,
+            "communication": _communication(groups, stats),
         }
-    return {"convergence": convergence, "scenarios": scenarios, "reference": ref,
+    return {"convergence": convergence, "scenarios": scenarios, "reference": ref, "study": _study(scenarios),
             "runs": len(results), "wall_s": float(sum(r.wall_s for r in results))}
 
 
@@ -369,6 +440,29 @@ def render_markdown(report: dict[str, Any], command: str = "", wall_s: float | N
                 lines.append(f"| {a} ({ratio}) | {fr['label']} | {fr['n']} | {fr['mean']:.2f} "
                              f"[{fr['ci_low']:.2f}, {fr['ci_high']:.2f}] | {gain} |")
             lines.append("")
+        ctx = s.get("context")
+        if ctx:
+            lines += [f"Scenario context: heterogeneity {ctx['heterogeneity']:g}; the nearest heuristic scores "
+                      f"{ctx['nearest']:.2f} on the {ctx['worlds']} evaluation worlds, {ctx['nearest_fraction']:.2f} "
+                      f"of the analytic upper bound {ctx['upper_bound']:.1f} (headroom {ctx['headroom']:.2f}).", ""]
+        if s.get("vs_nearest"):
+            lines += ["Against the nearest heuristic on the same worlds (greedy average return; CI over seeds):", "",
+                      "| algorithm | gain over nearest [95% CI] | seeds above nearest |", "| --- | --- | --- |"]
+            for label, v in s["vs_nearest"].items():
+                lines.append(f"| {label} | {_pct(v['return_gain'])}{_ci(v['return_gain_ci'])} | "
+                             f"{v['seeds_above']}/{v['seeds']} |")
+            lines.append("")
+        if s.get("communication"):
+            lines += ["Return against communication (federated bytes up and down, all agents, per run):", "",
+                      "| algorithm | aggregation period (update rounds) | federated MB per run | average return "
+                      "[95% CI] | gain over MADDPG [95% CI] |", "| --- | --- | --- | --- | --- |"]
+            for label, c in sorted(s["communication"].items(), key=lambda kv: (kv[1]["algo"], kv[1]["comm_bytes"])):
+                p = s.get("vs_maddpg", {}).get(label)
+                gain = "-" if p is None else f"{_pct(p['return_gain'])}{_ci(p['return_gain_ci'])}"
+                period = "-" if c["comm_bytes"] == 0 or c["aggregate_every"] is None else str(c["aggregate_every"])
+                lines.append(f"| {label} | {period} | {c['comm_bytes'] / 1e6:.1f} | {_return(c['final_return'])} "
+                             f"| {gain} |")
+            lines.append("")
         learned = {lb: st for lb, st in s["algorithms"].items() if st.get("alpha_blocks")}
         for label, st in learned.items():
             ab = st["alpha_blocks"]
@@ -377,6 +471,20 @@ def render_markdown(report: dict[str, Any], command: str = "", wall_s: float | N
                       "| --- |" + " --- |" * len(ab["episode"]),
                       "| alpha | " + " | ".join(f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi
                                               in zip(ab["mean"], ab["min"], ab["max"], strict=True)) + " |", ""]
+    if len(report.get("study", [])) >= 2:
+        bases = list(dict.fromkeys(b for row in report["study"] for b in row["vs"]))
+        lines += ["## Across scenarios: the proposed algorithm's gain against heterogeneity and headroom", "",
+                  "| scenario | heterogeneity | nearest / bound | headroom | " + " | ".join(f"gain over {b} [95% CI]"
+                                                                                  for b in bases)
+                  + " | gain over nearest [95% CI] |", "| --- " * (5 + len(bases)) + "|"]
+        for row in report["study"]:
+            gains = " | ".join(f"{_pct(row['vs'][b]['return_gain'])}{_ci(row['vs'][b]['return_gain_ci'])}"
+                               if b in row["vs"] else "-" for b in bases)
+            vn = row["vs_nearest"]
+            near = "-" if vn is None else f"{_pct(vn['return_gain'])}{_ci(vn['return_gain_ci'])}"
+            lines.append(f"| {row['scenario']} ({row['pf_label']}) | {row['heterogeneity']:g} | "
+                         f"{row['nearest_fraction']:.2f} | {row['headroom']:.2f} | {gains} | {near} |")
+        lines.append("")
     return "\n".join(lines) + "\n"
 
 
@@ -463,4 +571,62 @@ def write_figures(report: dict[str, Any], out: Path) -> list[Path]:
             ax.set_title(f"Fig. 4: mixing weight alpha, {sc_label}")
             ax.legend()
             paths.append(_save(plt, fig, out / f"fig4_alpha_{sc_label}.png"))
+        comm = s.get("communication") or {}
+        if sum(c["comm_bytes"] > 0 for c in comm.values()) >= 2:
+            paths.append(_comm_figure(plt, sc_label, comm, out))
+    study = report.get("study", [])
+    for key, name in (("heterogeneity", "heterogeneity of the regions (the scenario's h)"),
+                      ("headroom", "headroom: 1 - nearest / upper bound")):
+        if len({row[key] for row in study}) >= 2:
+            paths.append(_study_figure(plt, study, key, name, out))
     return paths
+
+
+def _comm_figure(plt: Any, sc_label: str, comm: dict[str, Any], out: Path) -> Path:
+    """Average return (95% CI) against a run's federated bytes, one line per algorithm over its
+    aggregation periods; the algorithms that do not communicate as horizontal lines."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    by_algo: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for c in comm.values():
+        by_algo[c["algo"]].append(c)
+    for algo, rows in sorted(by_algo.items()):
+        rows.sort(key=lambda c: c["comm_bytes"])
+        fr = [c["final_return"] for c in rows]
+        if all(c["comm_bytes"] == 0 for c in rows):
+            ax.axhline(fr[0]["mean"], ls="--", color="grey", label=f"{algo} (no communication)")
+            continue
+        x = [c["comm_bytes"] / 1e6 for c in rows]
+        y = [f["mean"] for f in fr]
+        err = [[f["mean"] - f["ci_low"] for f in fr], [f["ci_high"] - f["mean"] for f in fr]]
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=algo)
+        for xi, yi, c in zip(x, y, rows, strict=True):
+            ax.annotate(f"P={c['aggregate_every']}", (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.set_xscale("log")
+    ax.set_xlabel("federated MB per run (up and down, all agents)")
+    ax.set_ylabel("average return (95% CI)")
+    ax.set_title(f"Return against communication, {sc_label}")
+    ax.legend()
+    return _save(plt, fig, out / f"fig_comm_{sc_label}.png")
+
+
+def _study_figure(plt: Any, study: list[dict[str, Any]], key: str, name: str, out: Path) -> Path:
+    """The proposed algorithm's return gain (95% CI) over each baseline against a scenario property."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    bases = list(dict.fromkeys(b for row in study for b in row["vs"]))
+    for i, base in enumerate(bases):
+        rows = sorted((row for row in study if base in row["vs"]), key=lambda row: row[key])
+        span = max(row[key] for row in study) - min(row[key] for row in study)
+        x = np.array([row[key] for row in rows]) + (i - (len(bases) - 1) / 2) * 0.01 * span  # side by side
+        g = [row["vs"][base] for row in rows]
+        y = [100 * v["return_gain"] for v in g]
+        err = [[100 * (v["return_gain"] - v["return_gain_ci"][0]) for v in g],
+               [100 * (v["return_gain_ci"][1] - v["return_gain"]) for v in g]]
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=f"over {base}")
+        for xi, yi, row in zip(x, y, rows, strict=True):
+            ax.annotate(row["scenario"], (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.axhline(0.0, color="grey", lw=0.8)
+    ax.set_xlabel(name)
+    ax.set_ylabel("return gain, % (95% CI)")
+    ax.set_title(f"{PROPOSED}'s gain against {key} (one point per scenario)")
+    ax.legend()
+    return _save(plt, fig, out / f"fig_study_{key}.png")

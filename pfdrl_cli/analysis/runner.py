@@ -61,7 +61,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from pfdrl_cli.analysis.grid import RESULTS_FILE, Cell, local_returns, write_results
+from pfdrl_cli.analysis.grid import RESULTS_FILE, Cell, comm_per_episode, local_returns, write_results
 from pfdrl_cli.learn.algos import algorithm
 
 _STOP = {"flag": False}  # set by a signal: the task in flight stops at its next episode boundary
@@ -312,7 +312,10 @@ def _train_segment(task: Task, out: Path, cells: list[Cell], resume: bool) -> st
     if not (points and all(p is not None and p[0] >= first.episodes for p in points)):
         # (every run checkpointed at its last episode, killed before results.json: nothing to
         # train, and no empty segment)
-        cfg = LearnerConfig.from_preset(first.preset, **dict(task.learner), algo=first.algo, alpha=first.alpha,
+        options = dict(task.learner)
+        if first.aggregate_every is not None:  # the cell's own period (compare --aggregate-every)
+            options["aggregate_every"] = first.aggregate_every
+        cfg = LearnerConfig.from_preset(first.preset, **options, algo=first.algo, alpha=first.alpha,
                                         personalize=task.personalize)
         evals: dict[str, Any] = {}  # a fresh cell: train's defaults for its --episodes
         if resume:  # a resumed cell keeps its own greedy-evaluation schedule, as train --resume does
@@ -333,10 +336,13 @@ def _train_segment(task: Task, out: Path, cells: list[Cell], resume: bool) -> st
     for c, d in zip(cells, dirs, strict=True):
         log = open_log(d)
         # the learned alpha_n's course, for the algorithms the registry says learn it (apf-maddpg)
-        alpha = [m["alpha"] for m in log.train_metrics()] if "alpha" in algorithm(c.algo).traces else None
+        metrics = log.train_metrics()
+        learner_table = resume_config(log)[0]  # the config the run trained with, for the report
+        alpha = [m["alpha"] for m in metrics] if "alpha" in algorithm(c.algo).traces else None
         write_results(d, c, log.episodes(), wall / len(cells),
-                      {"alpha": alpha, "scenario": sc.to_dict()}, local_return=local_returns(log),
-                      evaluations=log.evaluations())
+                      {"alpha": alpha, "scenario": sc.to_dict(), "learner": learner_table,
+                       "comm_bytes": comm_per_episode(log.episodes(), metrics)},
+                      local_return=local_returns(log), evaluations=log.evaluations())
     return "done"
 
 

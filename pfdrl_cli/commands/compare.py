@@ -1,7 +1,8 @@
 """Compare MADDPG, F-MADDPG and PF-MADDPG over seeds and scenarios: Table 1, Figs 2-3 (Fig. 4: --alphas).
 
-Each cell (scenario x algorithm [x alpha] x seed) is an ordinary run directory under --out
-(<out>/<scenario label>/<algo>[-a<alpha>]/s<seed>), so every run can be replayed and evaluated; each also writes
+Each cell (scenario x algorithm [x alpha] [x aggregation period] x seed) is an ordinary run
+directory under --out (<out>/<scenario label>/<algo>[-a<alpha>][-agg<P>]/s<seed>), so every run
+can be replayed and evaluated; each also writes
 a compact results.json from which the report is rebuilt without the logs (--from DIR...), and
 its progress.csv as it trains; with TensorBoard installed (the [tb] extra) each cell's event
 files too, so tensorboard --logdir <out> shows every cell's curves side by side.
@@ -43,6 +44,7 @@ else:
 DEFAULT_EPISODES = 300
 EXAMPLES = examples("pfdrl compare --scenario smoke --preset smoke --seeds 2 --episodes 20 --out runs/cmp-smoke",
                     "pfdrl compare --users 45 --algos pf-maddpg --alphas 0.3,0.5,0.7,0.9",
+                    "pfdrl compare --scenario moving-45 --algos maddpg,f-maddpg,pf-maddpg --aggregate-every 1,4,16",
                     "pfdrl compare --backend ray --address auto --out /shared/runs/cmp",
                     "pfdrl compare --from runs/cmp-smoke --out runs/cmp-report")
 
@@ -61,6 +63,9 @@ def command(
                                   "(Algorithm 1 as written) | paper-cadence | smoke."),
     alphas: str = typer.Option(None, "--alphas", help="PF-MADDPG mixing weights to sweep, e.g. 0.3,0.5,0.7,0.9.",
                                metavar="ALPHA[,ALPHA...]"),
+    aggregate_every: str = typer.Option(None, "--aggregate-every", help="Aggregation periods to sweep for the "
+                                        "federated algorithms (update rounds per federated round), e.g. 1,4,16,64; "
+                                        "the report sets return against federated bytes.", metavar="P[,P...]"),
     heterogeneity: str = typer.Option(None, "--heterogeneity", help="Heterogeneity levels in [0, 1] to sweep.",
                                       metavar="H[,H...]"),
     scenario: str = typer.Option(None, "--scenario", help="Scenario preset or .toml (default paper-30 / paper-45).",
@@ -136,14 +141,24 @@ def command(
         alpha_list = parse_float_list(alphas, "--alphas", 0.0, 1.0) if alphas else None
         het_list: list[float | None] = (list(parse_float_list(heterogeneity, "--heterogeneity", 0.0, 1.0))
                                         if heterogeneity else [None])
+        period_list = (list(dict.fromkeys(parse_int_list(aggregate_every, "--aggregate-every", minimum=1)))
+                       if aggregate_every else None)
         from pfdrl_cli.commands.train import _check_record
 
         _check_record(record)
         overrides = _learner_overrides(learner or [], device, preset)
+        if period_list:
+            from pfdrl_cli.learn.algos import algorithm
+
+            if any(k == "aggregate_every" for k, _ in overrides):
+                raise UsageError("--aggregate-every and --learner aggregate_every=... both set the aggregation "
+                                 "period; give one")
+            if not any(algorithm(a).federated for a in algo_list):
+                raise UsageError(f"--aggregate-every: none of --algos ({', '.join(algo_list)}) aggregates")
         scenarios = _scenarios(scenario, user_list, het_list)
         out_dir = out or Path("runs") / time.strftime("compare-%Y%m%dT%H%M%SZ", time.gmtime())
         cells = expand_grid(scenarios=scenarios, algos=algo_list, seeds=seed_values, alphas=alpha_list,
-                            episodes=episodes, preset=preset)
+                            episodes=episodes, preset=preset, aggregate_every=period_list)
         for c in cells:
             c.run_dir(out_dir)  # every cell's directory stays under --out, checked before anything is written
         from pfdrl_cli.limits import check_compare

@@ -29,6 +29,7 @@ class Algorithm:
     # algorithm itself, or a variant (compared against MADDPG like every algorithm)
     table1: Literal["baseline", "proposed", "variant"] = "variant"
     traces: tuple[str, ...] = ()  # /pfdrl/train metrics whose course `compare` keeps and reports (apf: alpha)
+    federated: bool = True  # its agents upload and download parameters (its Rule.federated; tested equal)
 
     def rule(self) -> type[AggregationRule]:
         """The aggregation rule's class (imports torch)."""
@@ -44,7 +45,7 @@ class Algorithm:
 ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
     Algorithm("maddpg", "maddpg", "MADDPG: every agent trains its own actor and critic, no aggregation",
               "Lowe et al. 2017, Multi-Agent Actor-Critic for Mixed Cooperative-Competitive Environments",
-              table1="baseline"),
+              table1="baseline", federated=False),
     Algorithm("f-maddpg", "fmaddpg", "F-MADDPG: FedAvg of the actors and critics (eqs 14-15) replaces every "
               "agent's own at each federated round",
               "McMahan et al. 2017, Communication-Efficient Learning of Deep Networks from Decentralized Data",

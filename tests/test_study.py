@@ -1,0 +1,157 @@
+"""The study's measures in `pfdrl compare`: the aggregation-period sweep (return against federated
+bytes), each scenario's context (nearest heuristic, upper bound, headroom) and the gains across
+scenarios."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pfdrl_cli.analysis.grid import Cell, expand_grid, read_results
+from pfdrl_cli.analysis.headroom import baseline_returns, upper_bound
+from pfdrl_cli.cli import main
+from pfdrl_cli.learn.algos import ALGORITHMS
+from pfdrl_cli.sim import load_scenario
+
+SWEEP = ["compare", "--scenario", "smoke", "--preset", "smoke", "--seeds", "2", "--episodes", "8",
+         "--checkpoint-every", "0", "--record", "summary", "--no-figures", "--jobs", "1"]
+
+
+def test_the_registry_says_which_algorithms_communicate_as_their_rules_do():
+    for a in ALGORITHMS.values():
+        assert a.federated == a.rule().federated, a.name
+    assert not ALGORITHMS["maddpg"].federated
+
+
+def test_aggregation_periods_multiply_only_the_federated_algorithms():
+    cells = expand_grid(scenarios=[("smoke", "smoke", None, None)], algos=["maddpg", "f-maddpg", "pf-maddpg"],
+                        seeds=[0], alphas=[0.5], episodes=4, preset="smoke", aggregate_every=[1, 8])
+    assert sorted(c.label for c in cells) == ["f-maddpg-agg1", "f-maddpg-agg8", "maddpg", "pf-maddpg-a0.5-agg1",
+                                              "pf-maddpg-a0.5-agg8"]
+    # a sweep value is part of what a batched learner must share
+    a, b = (c for c in cells if c.algo == "f-maddpg")
+    assert a.group_key() != b.group_key()
+    # results written before the field existed read as "the learner's own period"
+    assert Cell("smoke", "smoke", None, None, "maddpg", None, 0, 4, "smoke").aggregate_every is None
+
+
+def _bytes_and_rounds(run_dir: Path) -> tuple[int, int, int]:
+    """(federated bytes from results.json, update rounds and aggregations from the log's train rows)."""
+    from pfdrl_cli.record import open_log
+
+    res = read_results(run_dir / "results.json")
+    rows = open_log(run_dir).train_metrics()
+    assert res.comm_total_bytes is not None and res.learner is not None
+    rounds = int(round(sum(r["updates"] for r in rows) / res.learner["updates_per_step"]))
+    return int(res.comm_total_bytes), rounds, res.aggregate_every or 0
+
+
+def test_a_period_sweep_trains_each_period_and_counts_its_bytes(tmp_path: Path, capsys):
+    out = tmp_path / "cmp"
+    assert main([*SWEEP, "--algos", "maddpg,f-maddpg", "--aggregate-every", "1,3", "--out", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    sc = report["scenarios"]["smoke"]
+    assert set(sc["algorithms"]) == {"maddpg", "f-maddpg-agg1", "f-maddpg-agg3"}
+    per_agg = {}
+    for label, period in (("f-maddpg-agg1", 1), ("f-maddpg-agg3", 3)):
+        for seed in (0, 1):
+            total, rounds, recorded = _bytes_and_rounds(out / "smoke" / label / f"s{seed}")
+            assert recorded == period  # the run's own learner config says which period it trained with
+            assert rounds > 3
+            aggregations = rounds // period  # every period-th round aggregates (Algorithm 1)
+            per_agg.setdefault("unit", total / aggregations)
+            assert total == aggregations * per_agg["unit"]  # the same bytes per aggregation at every period
+    # per aggregation every agent uploads and downloads its actor and critic in float32: by hand,
+    # two-hidden-layer MLPs o_n -> 2 (actor) and (s, a_1..a_N) -> 1 (critic), weights and biases
+    from pfdrl_cli.learn import LearnerConfig
+    from pfdrl_cli.sim import UavMecEnv
+
+    sc_obj = load_scenario("smoke")
+    env, (h1, h2) = UavMecEnv(sc_obj, num_envs=1, seed=0), LearnerConfig.from_preset("smoke").hidden
+    N = sc_obj.num_uavs
+
+    def mlp(n_in: int, n_out: int) -> int:
+        return (n_in + 1) * h1 + (h1 + 1) * h2 + (h2 + 1) * n_out
+
+    assert per_agg["unit"] == 2 * N * 4 * (mlp(env.obs_dim, 2) + mlp(env.state_dim + 2 * N, 1))
+    comm = sc["communication"]
+    assert comm["maddpg"]["comm_bytes"] == 0
+    assert comm["f-maddpg-agg1"]["comm_bytes"] > 2.5 * comm["f-maddpg-agg3"]["comm_bytes"] > 0
+    assert comm["f-maddpg-agg3"]["aggregate_every"] == 3
+    md = (out / "report.md").read_text()
+    assert "Return against communication" in md and "| f-maddpg-agg3 | 3 |" in md
+    # the period sweep is not an alpha sweep
+    assert sc["alpha_sweep"] == {}
+
+
+def test_period_sweep_usage_errors_exit_2(tmp_path: Path, capsys):
+    for args, needle in ((["--aggregate-every", "0"], "--aggregate-every: 0 must be >= 1"),
+                         (["--aggregate-every", "2,x"], "'x' is not an integer"),
+                         (["--algos", "maddpg", "--aggregate-every", "2"], "none of --algos (maddpg) aggregates"),
+                         (["--aggregate-every", "2", "--learner", "aggregate_every=4"], "give one")):
+        assert main([*SWEEP, *args, "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.fixture(scope="module")
+def het_sweep(tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("het") / "cmp"
+    assert main([*SWEEP, "--algos", "maddpg,f-maddpg,pf-maddpg", "--heterogeneity", "0,1", "--out", str(out),
+                 "--json"]) == 0
+    return out, json.loads((out / "report.json").read_text())
+
+
+def test_each_scenario_is_set_against_nearest_and_its_bound_on_the_evaluation_worlds(het_sweep):
+    out, report = het_sweep
+    for label, h in (("smoke-h0", 0.0), ("smoke-h1", 1.0)):
+        s = report["scenarios"][label]
+        ctx = s["context"]
+        sc = load_scenario("smoke", heterogeneity=h)
+        # the same worlds the greedy curve plays: the standard evaluation worlds
+        nearest = float(baseline_returns(sc, "nearest", ctx["worlds"]).mean())
+        assert ctx["heterogeneity"] == h and ctx["nearest"] == pytest.approx(nearest, rel=1e-12)
+        assert ctx["upper_bound"] == upper_bound(sc) and ctx["headroom"] == pytest.approx(1 - nearest / upper_bound(sc))
+        # the gain over nearest of each algorithm, from its seeds' greedy average returns
+        for algo, v in s["vs_nearest"].items():
+            per_seed = np.array(s["algorithms"][algo]["final_return_per_seed"])
+            assert v["return_gain"] == pytest.approx((per_seed.mean() - nearest) / abs(nearest))
+            assert v["return_gain_ci"][0] <= v["return_gain"] <= v["return_gain_ci"][1]
+            assert v["seeds_above"] == int((per_seed > nearest).sum())
+
+
+def test_the_study_rows_carry_each_scenarios_table1_gains_and_draw_the_figures(het_sweep, tmp_path: Path, capsys):
+    out, report = het_sweep
+    rows = {r["scenario"]: r for r in report["study"]}
+    assert set(rows) == {"smoke-h0", "smoke-h1"}
+    for label, row in rows.items():
+        s = report["scenarios"][label]
+        assert row["heterogeneity"] == s["context"]["heterogeneity"]
+        assert row["vs"]["maddpg"]["return_gain"] == s["table1"]["maddpg"]["return_gain"]
+        assert row["vs"]["f-maddpg"]["return_gain_ci"] == s["table1"]["f-maddpg"]["return_gain_ci"]
+    md = (out / "report.md").read_text()
+    assert "## Across scenarios" in md and "| smoke-h1 (pf-maddpg) | 1 |" in md
+    pytest.importorskip("matplotlib")
+    rebuilt = tmp_path / "fig"
+    assert main(["compare", "--from", str(out), "--out", str(rebuilt)]) == 0
+    capsys.readouterr()
+    assert {"fig_study_heterogeneity.png", "fig_study_headroom.png"} <= {p.name for p in rebuilt.glob("*.png")}
+
+
+def test_results_without_a_scenario_have_no_context_and_no_study(tmp_path: Path, capsys):
+    """Results files of pfdrl < 0.2 (no scenario, no bytes) still build their report."""
+    from tests.test_compare import _synthetic
+
+    for algo in ("maddpg", "pf-maddpg"):
+        for seed in (0, 1):
+            _synthetic(tmp_path / "res", algo, seed, 100.0, 50)
+    assert main(["compare", "--from", str(tmp_path / "res"), "--out", str(tmp_path / "rep"), "--json",
+                 "--no-figures"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    s = next(iter(report["scenarios"].values()))
+    assert s["context"] is None and s["vs_nearest"] is None and s["communication"] == {}
+    assert report["study"] == []
