@@ -212,7 +212,7 @@ def check_compare(cells: Sequence[Any], learner: Mapping[str, Any] | Iterable[tu
     from pfdrl_cli.learn.config import LearnerConfig
     from pfdrl_cli.sim import load_scenario
 
-    check_count(len(cells), "the compare grid's runs (scenarios x algorithms x alphas x seeds)", 1, CELLS_MAX)
+    check_count(len(cells), "the compare grid's runs (scenarios x algorithms x alphas x periods x seeds)", 1, CELLS_MAX)
     check_count(jobs, "--jobs", 1, JOBS_MAX)
     overrides = dict(learner)
     groups: dict[Any, list[Any]] = {}

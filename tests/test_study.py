@@ -10,9 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pfdrl_cli.analysis.grid import Cell, expand_grid, read_results
+from pfdrl_cli.analysis.grid import Cell, expand_grid, read_results, write_results
 from pfdrl_cli.analysis.headroom import baseline_returns, upper_bound
 from pfdrl_cli.cli import main
+from pfdrl_cli.errors import DataError
 from pfdrl_cli.learn.algos import ALGORITHMS
 from pfdrl_cli.sim import load_scenario
 
@@ -77,12 +78,17 @@ def test_a_period_sweep_trains_each_period_and_counts_its_bytes(tmp_path: Path, 
         return (n_in + 1) * h1 + (h1 + 1) * h2 + (h2 + 1) * n_out
 
     assert per_agg["unit"] == 2 * N * 4 * (mlp(env.obs_dim, 2) + mlp(env.state_dim + 2 * N, 1))
-    comm = sc["communication"]
+    comm = sc["communication"]["groups"]
     assert comm["maddpg"]["comm_bytes"] == 0
     assert comm["f-maddpg-agg1"]["comm_bytes"] > 2.5 * comm["f-maddpg-agg3"]["comm_bytes"] > 0
     assert comm["f-maddpg-agg3"]["aggregate_every"] == 3
     md = (out / "report.md").read_text()
     assert "Return against communication" in md and "| f-maddpg-agg3 | 3 |" in md
+    # nearest is what `pfdrl evaluate --policy nearest` scores on its default worlds, the greedy
+    # curve's worlds
+    assert main(["evaluate", "--policy", "nearest", "--scenario", "smoke", "--record", "summary",
+                 "--out", str(tmp_path / "near"), "--json"]) == 0
+    assert sc["context"]["nearest"] == pytest.approx(json.loads(capsys.readouterr().out)["mean_return"], rel=1e-12)
     # the period sweep is not an alpha sweep
     assert sc["alpha_sweep"] == {}
 
@@ -91,7 +97,8 @@ def test_period_sweep_usage_errors_exit_2(tmp_path: Path, capsys):
     for args, needle in ((["--aggregate-every", "0"], "--aggregate-every: 0 must be >= 1"),
                          (["--aggregate-every", "2,x"], "'x' is not an integer"),
                          (["--algos", "maddpg", "--aggregate-every", "2"], "none of --algos (maddpg) aggregates"),
-                         (["--aggregate-every", "2", "--learner", "aggregate_every=4"], "give one")):
+                         (["--aggregate-every", "2", "--learner", "aggregate_every=4"], "give one"),
+                         (["--aggregate-every", "2", "--alphas", "0.5"], "one axis at a time")):
         assert main([*SWEEP, *args, "--out", str(tmp_path / "o")]) == 2
         err = capsys.readouterr().err
         assert needle in err and len(err.strip().splitlines()) == 1
@@ -155,3 +162,59 @@ def test_results_without_a_scenario_have_no_context_and_no_study(tmp_path: Path,
     s = next(iter(report["scenarios"].values()))
     assert s["context"] is None and s["vs_nearest"] is None and s["communication"] == {}
     assert report["study"] == []
+
+
+def _synthetic(root: Path, algo: str, seed: int, level: float, period: int | None) -> Path:
+    """A results file of a flat greedy curve at `level` (16 worlds, 2 UAVs) for a cell of `period`."""
+    cell = Cell("smoke", "smoke", None, None, algo, None, seed, 20, "smoke", period)
+    d = cell.run_dir(root)
+    d.mkdir(parents=True)
+    eps = [{"episode": t, "return": [level] * 2, "avg_rate_bps": 1e7, "energy_j": [1.0] * 2, "violations": [0] * 2}
+           for t in range(20)]
+    evals = [{"trained_episodes": k, "world": w, "return": [level + 0.01 * seed] * 2}
+             for k in (0, 10, 20) for w in range(16)]
+    write_results(d, cell, eps, 1.0, {"comm_bytes": [0 if algo == "maddpg" else 100 // (period or 1)] * 20},
+                  evaluations=evals)
+    return d / "results.json"
+
+
+def test_table1_of_a_period_sweep_sets_each_baseline_at_the_proposed_groups_period(tmp_path: Path, capsys):
+    levels = {("maddpg", None): 100.0, ("f-maddpg", 4): 104.0, ("f-maddpg", 16): 90.0,
+              ("pf-maddpg", 4): 110.0, ("pf-maddpg", 16): 95.0}
+    for (algo, period), level in levels.items():
+        for seed in (0, 1):
+            _synthetic(tmp_path / "res", algo, seed, level, period)
+    assert main(["compare", "--from", str(tmp_path / "res"), "--out", str(tmp_path / "rep"), "--json",
+                 "--no-figures"]) == 0
+    s = json.loads(capsys.readouterr().out)["scenarios"]["smoke"]
+    # the smallest period's PF-MADDPG, against F-MADDPG at that period (never a string-ordered agg16)
+    assert s["pf_label"] == "pf-maddpg-agg4"
+    assert s["table1"]["maddpg"]["return_gain"] == pytest.approx(110.005 / 100.005 - 1)
+    assert s["table1"]["f-maddpg"]["return_gain"] == pytest.approx(110.005 / 104.005 - 1)
+    assert s["alpha_sweep"] == {}
+    comm = s["communication"]["groups"]
+    assert comm["maddpg"]["comm_bytes"] == 0 and comm["pf-maddpg-agg16"]["comm_bytes"] == 20 * (100 // 16)
+    assert comm["f-maddpg-agg4"]["aggregate_every"] == 4
+
+
+def test_a_results_file_without_the_period_field_reads_as_the_learners_own(tmp_path: Path):
+    path = _synthetic(tmp_path, "f-maddpg", 0, 100.0, None)
+    d = json.loads(path.read_text())
+    del d["cell"]["aggregate_every"]
+    path.write_text(json.dumps(d))
+    res = read_results(path)
+    assert res.cell.aggregate_every is None and res.cell.label == "f-maddpg" and res.aggregate_every is None
+    for bad in ({"aggregate_every": 0}, {"aggregate_every": 2.5}):
+        d["cell"].update(bad)
+        path.write_text(json.dumps(d))
+        with pytest.raises(DataError, match="not a pfdrl results file"):
+            read_results(path)
+
+
+def test_a_results_file_with_a_bad_scenario_is_refused_on_read(tmp_path: Path):
+    path = _synthetic(tmp_path, "maddpg", 0, 100.0, None)
+    d = json.loads(path.read_text())
+    d["scenario"] = {**load_scenario("smoke").to_dict(), "num_users": -3}
+    path.write_text(json.dumps(d))
+    with pytest.raises(DataError, match="its scenario"):
+        read_results(path)

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from pfdrl_cli.atomic import atomic_write
-from pfdrl_cli.errors import DataError
+from pfdrl_cli.errors import DataError, UsageError
 from pfdrl_cli.learn.algos import algorithm
 from pfdrl_cli.rundir import child, is_safe_component, shown
 
@@ -98,8 +98,9 @@ def local_returns(log: Any) -> np.ndarray | None:
 
 
 def comm_per_episode(episodes: list[dict[str, Any]], metrics: list[dict[str, Any]]) -> list[int]:
-    """[T] federated bytes (up and down, all agents) of each training episode, from the /pfdrl/train
-    rows (`RunLog.train_metrics()`); 0 for an episode without a row (inside the warm-up)."""
+    """[T] federated bytes (up and down, all agents) logged with each training episode, from the
+    /pfdrl/train rows (`RunLog.train_metrics()`): with --envs E a batch's bytes go with its first
+    episode; 0 for an episode without a row. Their sum is the run's total."""
     by_episode = {int(m["episode"]): int(round(float(m.get("comm_bytes", 0.0)))) for m in metrics}
     return [by_episode.get(int(e["episode"]), 0) for e in episodes]
 
@@ -231,7 +232,8 @@ def _check_results(res: RunResult, path: Path) -> None:
         v = getattr(res.cell, name)
         if isinstance(v, bool) or not isinstance(v, kinds) or (isinstance(v, float) and not np.isfinite(v)):
             raise DataError(f"{path}: not a pfdrl results file (cell.{name} is {v!r})")
-    if res.cell.seed < 0 or res.cell.episodes < 1 or (res.cell.aggregate_every or 1) < 1:
+    if res.cell.seed < 0 or res.cell.episodes < 1 or (res.cell.aggregate_every is not None
+                                                      and res.cell.aggregate_every < 1):
         raise DataError(f"{path}: not a pfdrl results file (cell seed {res.cell.seed}, episodes {res.cell.episodes}, "
                         f"aggregate_every {res.cell.aggregate_every})")
     T, N = res.returns.shape
@@ -248,6 +250,13 @@ def _check_results(res: RunResult, path: Path) -> None:
             raise DataError(f"{path}: {name} has shape {list(a.shape)}, expected {list(shape)} (T episodes x N UAVs)")
         if not np.isfinite(a).all():
             raise DataError(f"{path}: {name} holds non-finite values (NaN or inf)")
+    if res.scenario is not None:  # the report plays the stored scenario (its context): a valid one
+        from pfdrl_cli.sim.scenario import scenario_from_dict
+
+        try:
+            scenario_from_dict(res.scenario, source=str(path))
+        except UsageError as e:
+            raise DataError(f"{path}: not a pfdrl results file (its scenario: {e})") from None
     if not (np.isfinite(res.wall_s) and res.wall_s >= 0):
         raise DataError(f"{path}: wall_s is {res.wall_s!r}, not a duration")
 
@@ -276,7 +285,5 @@ def find_results(paths: list[Path]) -> list[Path]:
         elif p.is_dir():
             found.extend(sorted(p.rglob(RESULTS_FILE)))
         elif not p.exists():
-            from pfdrl_cli.errors import UsageError
-
             raise UsageError(f"--from {p}: no such file or directory")
     return found

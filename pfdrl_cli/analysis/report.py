@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from collections import defaultdict
 from importlib import resources
 from pathlib import Path
@@ -25,13 +26,30 @@ def reference() -> dict[str, Any]:
     return json.loads((resources.files("pfdrl_cli") / "data" / "reference" / "paper.json").read_text())
 
 
+def _period(label: str) -> int | None:
+    """The aggregation period of a period sweep's label (`f-maddpg-agg16` -> 16), else None."""
+    m = re.search(r"-agg(\d+)$", label)
+    return int(m.group(1)) if m else None
+
+
 def _pf_label(labels: list[str]) -> str | None:
-    """Table 1's PF-MADDPG: the default alpha (0.7) run, else alpha 0.7 of a sweep, else any."""
+    """Table 1's PF-MADDPG: the default alpha (0.7) run, else alpha 0.7 of a sweep, else in a
+    period sweep the smallest period, else any."""
     for cand in (PROPOSED, f"{PROPOSED}-a0.7"):
         if cand in labels:
             return cand
     pf = [lb for lb in labels if lb.startswith(PROPOSED)]
-    return pf[0] if pf else None
+    return min(pf, key=lambda lb: (_period(lb) or 0, lb)) if pf else None
+
+
+def _baseline_label(base: str, pf: str, labels: list[str]) -> str | None:
+    """The group Table 1 sets `pf` against for `base`: in a period sweep the baseline at pf's
+    period (`f-maddpg-agg4` for `pf-maddpg-agg4`), else the plain one; None if neither ran."""
+    period = _period(pf)
+    for cand in ([f"{base}-agg{period}"] if period is not None else []) + [base]:
+        if cand in labels:
+            return cand
+    return None
 
 
 CURVES = ("greedy", "training")  # the headline curve when every run of a scenario has it, else the next
@@ -203,16 +221,20 @@ def scenario_context(runs: list[RunResult]) -> dict[str, Any] | None:
     heterogeneity knob, the nearest heuristic's mean return on the greedy evaluation's worlds (the
     first W standard evaluation worlds, as `pfdrl scenarios --headroom` plays them) and eq 7's
     analytic upper bound; headroom = 1 - nearest / bound, the share of the ceiling the heuristic
-    leaves. None when the results hold no scenario (files written by pfdrl < 0.2)."""
+    leaves. None when no results file holds its scenario. (Playing nearest takes well under a second
+    per scenario.)"""
     from pfdrl_cli.analysis.headroom import baseline_returns, upper_bound
-    from pfdrl_cli.rollout import DEFAULT_EVAL_WORLDS
+    from pfdrl_cli.rollout import DEFAULT_EVAL_WORLDS, EVAL_SEED
     from pfdrl_cli.sim.scenario import scenario_from_dict
 
     first = next((r for r in runs if r.scenario is not None), None)
     if first is None:
         return None
-    sc = scenario_from_dict(first.scenario, source=str(first.path))  # type: ignore[arg-type]
+    sc = scenario_from_dict(first.scenario, source=str(first.path))  # type: ignore[arg-type]  # checked on read
     worlds = first.eval_return.shape[1] if first.eval_return is not None else DEFAULT_EVAL_WORLDS
+    from pfdrl_cli.limits import check_rollout
+
+    check_rollout(sc, envs=min(worlds, 16), episodes=worlds, seed=EVAL_SEED)  # a results file is data
     nearest, bound = float(baseline_returns(sc, "nearest", worlds).mean()), upper_bound(sc)
     return {"heterogeneity": float(sc.heterogeneity), "worlds": int(worlds), "nearest": nearest,
             "upper_bound": bound, "nearest_fraction": nearest / bound, "headroom": 1.0 - nearest / bound}
@@ -232,17 +254,27 @@ def _vs_nearest(stats: dict[str, Any], nearest: float) -> dict[str, Any]:
 
 
 def _communication(groups: dict[str, list[RunResult]], stats: dict[str, Any]) -> dict[str, Any]:
-    """Return against federated bytes (the price of federation): per group its aggregation period,
-    the mean bytes up and down of a run (all agents) and its average return; empty unless some
-    federated group recorded its bytes."""
-    rows = {}
+    """Return against federated bytes (the price of federation): per group its aggregation period
+    (None when its runs differ in it, e.g. pooled from several --from directories), the mean bytes
+    up and down of a run (all agents) and its average return. An algorithm that does not
+    communicate counts 0 bytes; a federated group whose runs did not all record their bytes is
+    listed under "unrecorded". Empty unless some federated group recorded its bytes."""
+    from pfdrl_cli.learn.algos import algorithm
+
+    rows: dict[str, Any] = {}
+    unrecorded = []
     for label, runs in groups.items():
-        totals = [t for r in runs if (t := r.comm_total_bytes) is not None]
+        federated = algorithm(runs[0].cell.algo).federated
+        totals = [t for r in runs if (t := r.comm_total_bytes if federated else 0.0) is not None]
         if len(totals) < len(runs):
+            unrecorded.append(label)
             continue
-        rows[label] = {"algo": runs[0].cell.algo, "aggregate_every": runs[0].aggregate_every,
+        periods = {r.aggregate_every for r in runs}
+        rows[label] = {"algo": runs[0].cell.algo, "aggregate_every": periods.pop() if len(periods) == 1 else None,
                        "comm_bytes": float(np.mean(totals)), "final_return": stats[label]["final_return"]}
-    return rows if any(r["comm_bytes"] > 0 for r in rows.values()) else {}
+    if not any(r["comm_bytes"] > 0 for r in rows.values()):
+        return {}
+    return {"groups": rows, "unrecorded": sorted(unrecorded)}
 
 
 def _study(scenarios: dict[str, Any]) -> list[dict[str, Any]]:
@@ -281,8 +313,9 @@ def build_report(results: list[RunResult], convergence: str = "relative") -> dic
         table1 = {}
         if pf is not None:  # PF-MADDPG against MADDPG is already in vs_maddpg (same pair, same bootstrap)
             for base in BASELINES:
-                if base in stats:
-                    table1[base] = vs_maddpg[pf] if base == "maddpg" else _pair(stats[pf], stats[base])
+                base_label = _baseline_label(base, pf, labels)
+                if base_label is not None:
+                    table1[base] = vs_maddpg[pf] if base_label == "maddpg" else _pair(stats[pf], stats[base_label])
         pairs = {f"{a} vs {b}": {"probability_of_improvement": mt.probability_of_improvement(
             np.array(stats[a]["final_return_per_seed"]), np.array(stats[b]["final_return_per_seed"])),
             "return_gain": mt.return_gain(stats[a]["final_return"]["mean"], stats[b]["final_return"]["mean"])}
@@ -456,13 +489,18 @@ def render_markdown(report: dict[str, Any], command: str = "", wall_s: float | N
             lines += ["Return against communication (federated bytes up and down, all agents, per run):", "",
                       "| algorithm | aggregation period (update rounds) | federated MB per run | average return "
                       "[95% CI] | gain over MADDPG [95% CI] |", "| --- | --- | --- | --- | --- |"]
-            for label, c in sorted(s["communication"].items(), key=lambda kv: (kv[1]["algo"], kv[1]["comm_bytes"])):
+            comm = s["communication"]
+            for label, c in sorted(comm["groups"].items(), key=lambda kv: (kv[1]["algo"], kv[1]["comm_bytes"])):
                 p = s.get("vs_maddpg", {}).get(label)
                 gain = "-" if p is None else f"{_pct(p['return_gain'])}{_ci(p['return_gain_ci'])}"
-                period = "-" if c["comm_bytes"] == 0 or c["aggregate_every"] is None else str(c["aggregate_every"])
+                period = ("-" if c["comm_bytes"] == 0 else "mixed" if c["aggregate_every"] is None
+                          else str(c["aggregate_every"]))
                 lines.append(f"| {label} | {period} | {c['comm_bytes'] / 1e6:.1f} | {_return(c['final_return'])} "
                              f"| {gain} |")
             lines.append("")
+            if comm["unrecorded"]:
+                lines += [f"Left out (not every run's results file holds its bytes): {', '.join(comm['unrecorded'])}.",
+                          ""]
         learned = {lb: st for lb, st in s["algorithms"].items() if st.get("alpha_blocks")}
         for label, st in learned.items():
             ab = st["alpha_blocks"]
@@ -571,7 +609,7 @@ def write_figures(report: dict[str, Any], out: Path) -> list[Path]:
             ax.set_title(f"Fig. 4: mixing weight alpha, {sc_label}")
             ax.legend()
             paths.append(_save(plt, fig, out / f"fig4_alpha_{sc_label}.png"))
-        comm = s.get("communication") or {}
+        comm = (s.get("communication") or {}).get("groups", {})
         if sum(c["comm_bytes"] > 0 for c in comm.values()) >= 2:
             paths.append(_comm_figure(plt, sc_label, comm, out))
     study = report.get("study", [])
@@ -600,7 +638,8 @@ def _comm_figure(plt: Any, sc_label: str, comm: dict[str, Any], out: Path) -> Pa
         err = [[f["mean"] - f["ci_low"] for f in fr], [f["ci_high"] - f["mean"] for f in fr]]
         ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=algo)
         for xi, yi, c in zip(x, y, rows, strict=True):
-            ax.annotate(f"P={c['aggregate_every']}", (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7)
+            ax.annotate(f"P={c['aggregate_every'] or 'mixed'}", (xi, yi), textcoords="offset points", xytext=(4, 4),
+                        fontsize=7)
     ax.set_xscale("log")
     ax.set_xlabel("federated MB per run (up and down, all agents)")
     ax.set_ylabel("average return (95% CI)")

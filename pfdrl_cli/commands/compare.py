@@ -153,6 +153,9 @@ def command(
             if any(k == "aggregate_every" for k, _ in overrides):
                 raise UsageError("--aggregate-every and --learner aggregate_every=... both set the aggregation "
                                  "period; give one")
+            if alpha_list:
+                raise UsageError("--aggregate-every and --alphas sweep one axis at a time; give one (a second "
+                                 "compare into another --out sweeps the other)")
             if not any(algorithm(a).federated for a in algo_list):
                 raise UsageError(f"--aggregate-every: none of --algos ({', '.join(algo_list)}) aggregates")
         scenarios = _scenarios(scenario, user_list, het_list)
