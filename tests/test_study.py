@@ -137,7 +137,7 @@ def test_the_study_rows_carry_each_scenarios_table1_gains_and_draw_the_figures(h
     assert set(rows) == {"smoke-h0", "smoke-h1"}
     for label, row in rows.items():
         s = report["scenarios"][label]
-        assert row["heterogeneity"] == s["context"]["heterogeneity"]
+        assert row["heterogeneity"] == s["context"]["heterogeneity"] and row["base"] == "smoke"
         assert row["vs"]["maddpg"]["return_gain"] == s["table1"]["maddpg"]["return_gain"]
         assert row["vs"]["f-maddpg"]["return_gain_ci"] == s["table1"]["f-maddpg"]["return_gain_ci"]
     md = (out / "report.md").read_text()

@@ -236,7 +236,8 @@ def scenario_context(runs: list[RunResult]) -> dict[str, Any] | None:
 
     check_rollout(sc, envs=min(worlds, 16), episodes=worlds, seed=EVAL_SEED)  # a results file is data
     nearest, bound = float(baseline_returns(sc, "nearest", worlds).mean()), upper_bound(sc)
-    return {"heterogeneity": float(sc.heterogeneity), "worlds": int(worlds), "nearest": nearest,
+    return {"scenario": first.cell.scenario, "heterogeneity": float(sc.heterogeneity), "worlds": int(worlds),
+            "nearest": nearest,
             "upper_bound": bound, "nearest_fraction": nearest / bound, "headroom": 1.0 - nearest / bound}
 
 
@@ -284,7 +285,8 @@ def _study(scenarios: dict[str, Any]) -> list[dict[str, Any]]:
     for label, s in scenarios.items():
         if s["context"] is None or not s["table1"]:
             continue
-        rows.append({"scenario": label, "pf_label": s["pf_label"], "heterogeneity": s["context"]["heterogeneity"],
+        rows.append({"scenario": label, "base": s["context"]["scenario"], "pf_label": s["pf_label"],
+                     "heterogeneity": s["context"]["heterogeneity"],
                      "headroom": s["context"]["headroom"], "nearest_fraction": s["context"]["nearest_fraction"],
                      "vs": {base: {"return_gain": p["return_gain"], "return_gain_ci": p["return_gain_ci"]}
                             for base, p in s["table1"].items()},
@@ -649,20 +651,28 @@ def _comm_figure(plt: Any, sc_label: str, comm: dict[str, Any], out: Path) -> Pa
 
 
 def _study_figure(plt: Any, study: list[dict[str, Any]], key: str, name: str, out: Path) -> Path:
-    """The proposed algorithm's return gain (95% CI) over each baseline against a scenario property."""
+    """The proposed algorithm's return gain (95% CI) over each baseline against a scenario property:
+    one line per scenario preset (its heterogeneity levels) and baseline, so only the levels of one
+    world are joined; a scenario alone is a point."""
     fig, ax = plt.subplots(figsize=(7, 4))
-    bases = list(dict.fromkeys(b for row in study for b in row["vs"]))
-    for i, base in enumerate(bases):
-        rows = sorted((row for row in study if base in row["vs"]), key=lambda row: row[key])
-        span = max(row[key] for row in study) - min(row[key] for row in study)
-        x = np.array([row[key] for row in rows]) + (i - (len(bases) - 1) / 2) * 0.01 * span  # side by side
-        g = [row["vs"][base] for row in rows]
-        y = [100 * v["return_gain"] for v in g]
-        err = [[100 * (v["return_gain"] - v["return_gain_ci"][0]) for v in g],
-               [100 * (v["return_gain_ci"][1] - v["return_gain"]) for v in g]]
-        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=f"over {base}")
-        for xi, yi, row in zip(x, y, rows, strict=True):
-            ax.annotate(row["scenario"], (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    baselines = list(dict.fromkeys(b for row in study for b in row["vs"]))
+    worlds = list(dict.fromkeys(row["base"] for row in study))
+    span = max(row[key] for row in study) - min(row[key] for row in study)
+    markers = "osD^v<>p"
+    for i, base in enumerate(baselines):
+        for j, world in enumerate(worlds):
+            rows = sorted((row for row in study if base in row["vs"] and row["base"] == world), key=lambda r: r[key])
+            if not rows:
+                continue
+            x = np.array([row[key] for row in rows]) + (i - (len(baselines) - 1) / 2) * 0.01 * span  # side by side
+            g = [row["vs"][base] for row in rows]
+            y = [100 * v["return_gain"] for v in g]
+            err = [[100 * (v["return_gain"] - v["return_gain_ci"][0]) for v in g],
+                   [100 * (v["return_gain_ci"][1] - v["return_gain"]) for v in g]]
+            ax.errorbar(x, y, yerr=err, marker=markers[j % len(markers)], capsize=3, color=f"C{i}",
+                        label=f"over {base}" + (f", {world}" if len(worlds) > 1 else ""))
+            for xi, yi, row in zip(x, y, rows, strict=True):
+                ax.annotate(row["scenario"], (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7)
     ax.axhline(0.0, color="grey", lw=0.8)
     ax.set_xlabel(name)
     ax.set_ylabel("return gain, % (95% CI)")
