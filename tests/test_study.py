@@ -218,3 +218,18 @@ def test_a_results_file_with_a_bad_scenario_is_refused_on_read(tmp_path: Path):
     path.write_text(json.dumps(d))
     with pytest.raises(DataError, match="its scenario"):
         read_results(path)
+
+
+def test_a_larger_episodes_trains_finished_cells_on_as_a_fresh_run_of_that_budget_would(tmp_path: Path, capsys):
+    """`compare --episodes 8` into the --out of a 4-episode compare resumes each run from its
+    last checkpoint: its training returns equal a fresh 8-episode run's."""
+    base = ["compare", "--scenario", "smoke", "--preset", "smoke", "--algos", "pf-maddpg", "--seeds", "2",
+            "--record", "summary", "--no-figures", "--jobs", "1", "--json"]
+    assert main([*base, "--episodes", "4", "--out", str(tmp_path / "a")]) == 0
+    assert main([*base, "--episodes", "8", "--out", str(tmp_path / "a")]) == 0
+    assert main([*base, "--episodes", "8", "--out", str(tmp_path / "b")]) == 0
+    capsys.readouterr()
+    for seed in (0, 1):
+        on, fresh = (read_results(tmp_path / x / "smoke" / "pf-maddpg" / f"s{seed}" / "results.json") for x in "ab")
+        assert on.cell.episodes == 8 and len(on.returns) == 8
+        np.testing.assert_array_equal(on.returns, fresh.returns)

@@ -182,13 +182,16 @@ def command(
                                         batch=batch_runs == "auto", command=command_line, envs=envs, record=record,
                                         checkpoint_every=checkpoint_every, personalize=personalize,
                                         learner=overrides, quiet=json_out, new_options=new_options)
+            from pfdrl_cli.analysis.runner import cell_state
+
+            # a results file of fewer episodes (a cell trained on to a larger --episodes) is not done
+            done = [c for c in cells if cell_state(c, out_dir) == "done"]
             if stopped:
-                finished = sum((c.run_dir(out_dir) / "results.json").is_file() for c in cells)
+                finished = len(done)
                 also = f"; {len(failed)} run(s) failed, e.g. {failed[0]['error']}" if failed else ""
                 raise Interrupted(f"interrupted: {finished} of {len(cells)} runs finished, the others stopped at "
                                   f"their last checkpoint; re-run the same command to resume{also}")
-            files = [c.run_dir(out_dir) / "results.json" for c in cells
-                     if (c.run_dir(out_dir) / "results.json").is_file()]
+            files = [c.run_dir(out_dir) / "results.json" for c in done]
             if not files:
                 raise RunFailure(f"every run failed; first error: {failed[0]['error'] if failed else 'unknown'}")
             results = [read_results(f) for f in files]
