@@ -150,12 +150,10 @@ def test_the_study_rows_carry_each_scenarios_table1_gains_and_draw_the_figures(h
 
 
 def test_results_without_a_scenario_have_no_context_and_no_study(tmp_path: Path, capsys):
-    """Results files of pfdrl < 0.2 (no scenario, no bytes) still build their report."""
-    from tests.test_compare import _synthetic
-
+    """Results files without a scenario or bytes (written by hand, or by pfdrl 0.1) still build their report."""
     for algo in ("maddpg", "pf-maddpg"):
         for seed in (0, 1):
-            _synthetic(tmp_path / "res", algo, seed, 100.0, 50)
+            _synthetic(tmp_path / "res", algo, seed, 100.0, None, comm=False)
     assert main(["compare", "--from", str(tmp_path / "res"), "--out", str(tmp_path / "rep"), "--json",
                  "--no-figures"]) == 0
     report = json.loads(capsys.readouterr().out)
@@ -164,8 +162,9 @@ def test_results_without_a_scenario_have_no_context_and_no_study(tmp_path: Path,
     assert report["study"] == []
 
 
-def _synthetic(root: Path, algo: str, seed: int, level: float, period: int | None) -> Path:
-    """A results file of a flat greedy curve at `level` (16 worlds, 2 UAVs) for a cell of `period`."""
+def _synthetic(root: Path, algo: str, seed: int, level: float, period: int | None, comm: bool = True) -> Path:
+    """A results file of a flat greedy curve at `level` (16 worlds, 2 UAVs) for a cell of `period`,
+    with bytes (`comm`) and without a scenario."""
     cell = Cell("smoke", "smoke", None, None, algo, None, seed, 20, "smoke", period)
     d = cell.run_dir(root)
     d.mkdir(parents=True)
@@ -173,8 +172,8 @@ def _synthetic(root: Path, algo: str, seed: int, level: float, period: int | Non
            for t in range(20)]
     evals = [{"trained_episodes": k, "world": w, "return": [level + 0.01 * seed] * 2}
              for k in (0, 10, 20) for w in range(16)]
-    write_results(d, cell, eps, 1.0, {"comm_bytes": [0 if algo == "maddpg" else 100 // (period or 1)] * 20},
-                  evaluations=evals)
+    extra = {"comm_bytes": [0 if algo == "maddpg" else 100 // (period or 1)] * 20} if comm else {}
+    write_results(d, cell, eps, 1.0, extra, evaluations=evals)
     return d / "results.json"
 
 
