@@ -232,3 +232,16 @@ def test_a_larger_episodes_trains_finished_cells_on_as_a_fresh_run_of_that_budge
         on, fresh = (read_results(tmp_path / x / "smoke" / "pf-maddpg" / f"s{seed}" / "results.json") for x in "ab")
         assert on.cell.episodes == 8 and len(on.returns) == 8
         np.testing.assert_array_equal(on.returns, fresh.returns)
+
+
+@pytest.mark.parametrize(("folder", "scenario", "gain", "ci"), [
+    ("room", "coverage-45", -0.009, (-0.021, 0.002)),
+    ("room", "moving-45", 0.028, (0.026, 0.029)),
+    ("room-gamma99", "coverage-45", 0.040, (0.033, 0.047)),
+])
+def test_the_committed_room_results_give_docs_gains_over_nearest(tmp_path: Path, capsys, folder, scenario, gain, ci):
+    """docs/results.md's "gain over nearest" figures, rebuilt from the committed results files."""
+    root = Path(__file__).resolve().parents[1] / "docs" / "results" / folder
+    assert main(["compare", "--from", str(root), "--out", str(tmp_path), "--json", "--no-figures"]) == 0
+    v = json.loads(capsys.readouterr().out)["scenarios"][scenario]["vs_nearest"]["pf-maddpg"]
+    assert round(v["return_gain"], 3) == gain and tuple(round(x, 3) for x in v["return_gain_ci"]) == ci
