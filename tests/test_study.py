@@ -238,6 +238,7 @@ def test_a_larger_episodes_trains_finished_cells_on_as_a_fresh_run_of_that_budge
     ("room", "coverage-45", -0.009, (-0.021, 0.002)),
     ("room", "moving-45", 0.028, (0.026, 0.029)),
     ("room-gamma99", "coverage-45", 0.040, (0.033, 0.047)),
+    ("room-gamma99-450", "coverage-45", 0.043, (0.036, 0.050)),
 ])
 def test_the_committed_room_results_give_docs_gains_over_nearest(tmp_path: Path, capsys, folder, scenario, gain, ci):
     """docs/results.md's "gain over nearest" figures, rebuilt from the committed results files."""
