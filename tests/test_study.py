@@ -246,3 +246,14 @@ def test_the_committed_room_results_give_docs_gains_over_nearest(tmp_path: Path,
     assert main(["compare", "--from", str(root), "--out", str(tmp_path), "--json", "--no-figures"]) == 0
     v = json.loads(capsys.readouterr().out)["scenarios"][scenario]["vs_nearest"]["pf-maddpg"]
     assert round(v["return_gain"], 3) == gain and tuple(round(x, 3) for x in v["return_gain_ci"]) == ci
+
+
+def test_the_committed_fig4_rerun_gives_docs_alpha_sweep(tmp_path: Path, capsys):
+    """docs/results.md's Fig. 4 at the corrected alpha, rebuilt from its results files."""
+    root = Path(__file__).resolve().parents[1] / "docs" / "results" / "fig4-every-update"
+    assert main(["compare", "--from", str(root), "--out", str(tmp_path), "--json", "--no-figures"]) == 0
+    s = json.loads(capsys.readouterr().out)["scenarios"]["paper-30"]
+    gains = {a: round(s["vs_maddpg"][fr["label"]]["return_gain"], 3) for a, fr in s["alpha_sweep"].items()}
+    assert gains == {"0.3": 0.007, "0.5": 0.007, "0.7": 0.005, "0.9": 0.005}
+    assert all(s["vs_maddpg"][fr["label"]]["return_gain_ci"][0] < 0 for fr in s["alpha_sweep"].values())
+    assert s["algorithms"]["apf-maddpg"]["alpha_final"] == pytest.approx([1.0] * 4, abs=1e-3)
