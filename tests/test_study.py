@@ -257,3 +257,13 @@ def test_the_committed_fig4_rerun_gives_docs_alpha_sweep(tmp_path: Path, capsys)
     assert gains == {"0.3": 0.007, "0.5": 0.007, "0.7": 0.005, "0.9": 0.005}
     assert all(s["vs_maddpg"][fr["label"]]["return_gain_ci"][0] < 0 for fr in s["alpha_sweep"].values())
     assert s["algorithms"]["apf-maddpg"]["alpha_final"] == pytest.approx([1.0] * 4, abs=1e-3)
+
+
+def test_a_results_file_of_an_unknown_algorithm_is_refused_on_read(tmp_path: Path, capsys):
+    path = _synthetic(tmp_path, "f-maddpg", 0, 100.0, 4)
+    d = json.loads(path.read_text())
+    d["cell"]["algo"] = "dqn"
+    path.write_text(json.dumps(d))
+    assert main(["compare", "--from", str(path), "--no-figures", "--out", str(tmp_path / "rep")]) == 1
+    err = capsys.readouterr().err
+    assert "cell.algo 'dqn' is not an algorithm" in err and len(err.strip().splitlines()) == 1

@@ -232,6 +232,11 @@ def _check_results(res: RunResult, path: Path) -> None:
         v = getattr(res.cell, name)
         if isinstance(v, bool) or not isinstance(v, kinds) or (isinstance(v, float) and not np.isfinite(v)):
             raise DataError(f"{path}: not a pfdrl results file (cell.{name} is {v!r})")
+    from pfdrl_cli.learn.algos import ALGORITHMS
+
+    if res.cell.algo not in ALGORITHMS:  # the report reads the registry's roles of each algorithm
+        raise DataError(f"{path}: not a pfdrl results file (cell.algo {shown(res.cell.algo)} is not an algorithm "
+                        f"of this pfdrl: {', '.join(ALGORITHMS)})")
     if res.cell.seed < 0 or res.cell.episodes < 1 or (res.cell.aggregate_every is not None
                                                       and res.cell.aggregate_every < 1):
         raise DataError(f"{path}: not a pfdrl results file (cell seed {res.cell.seed}, episodes {res.cell.episodes}, "
