@@ -150,7 +150,7 @@ class RunResult:
     eval_episode: np.ndarray | None = None  # [K] training episode of each greedy evaluation, when logged
     eval_return: np.ndarray | None = None  # [K, W, N] per-UAV return on each of the W held-out worlds
     comm_bytes: np.ndarray | None = None  # [T] federated bytes per training episode, when recorded
-    scenario: dict[str, Any] | None = None  # the run's scenario (`Scenario.to_dict()`), when recorded
+    scenario: Any = None  # the run's Scenario (parsed and checked on read), when recorded
     learner: dict[str, Any] | None = None  # the run's learner config table, when recorded
 
     @property
@@ -193,7 +193,7 @@ def read_results(path: Path) -> RunResult:
                                       if d.get("local_return") else None),
                         warmup_episodes=_warmup_episodes(d, cell), eval_episode=eval_episode, eval_return=eval_return,
                         comm_bytes=_counts(d["comm_bytes"], "comm_bytes") if d.get("comm_bytes") is not None else None,
-                        scenario=d["scenario"] if isinstance(d.get("scenario"), dict) else None,
+                        scenario=_scenario(d.get("scenario"), path),
                         learner=d["learner"] if isinstance(d.get("learner"), dict) else None)
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise DataError(f"{path}: not a pfdrl results file ({type(e).__name__}: {e})") from None
@@ -207,6 +207,18 @@ def read_results(path: Path) -> RunResult:
                         f"[{len(eval_episode)} evaluations, worlds, {returns.shape[1]} UAVs]")
     _check_results(res, path)
     return res
+
+
+def _scenario(d: Any, path: Path) -> Any:
+    """The stored scenario as a validated Scenario (the report plays it for its context), or None."""
+    if not isinstance(d, dict):
+        return None
+    from pfdrl_cli.sim.scenario import scenario_from_dict
+
+    try:
+        return scenario_from_dict(d, source=str(path))
+    except UsageError as e:
+        raise DataError(f"{path}: not a pfdrl results file (its scenario: {e})") from None
 
 
 def _counts(value: Any, name: str = "violations") -> np.ndarray:
@@ -255,13 +267,6 @@ def _check_results(res: RunResult, path: Path) -> None:
             raise DataError(f"{path}: {name} has shape {list(a.shape)}, expected {list(shape)} (T episodes x N UAVs)")
         if not np.isfinite(a).all():
             raise DataError(f"{path}: {name} holds non-finite values (NaN or inf)")
-    if res.scenario is not None:  # the report plays the stored scenario (its context): a valid one
-        from pfdrl_cli.sim.scenario import scenario_from_dict
-
-        try:
-            scenario_from_dict(res.scenario, source=str(path))
-        except UsageError as e:
-            raise DataError(f"{path}: not a pfdrl results file (its scenario: {e})") from None
     if not (np.isfinite(res.wall_s) and res.wall_s >= 0):
         raise DataError(f"{path}: wall_s is {res.wall_s!r}, not a duration")
 

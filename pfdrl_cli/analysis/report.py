@@ -225,12 +225,10 @@ def scenario_context(runs: list[RunResult]) -> dict[str, Any] | None:
     per scenario.)"""
     from pfdrl_cli.analysis.headroom import baseline_returns, upper_bound
     from pfdrl_cli.rollout import DEFAULT_EVAL_WORLDS, EVAL_SEED
-    from pfdrl_cli.sim.scenario import scenario_from_dict
-
     first = next((r for r in runs if r.scenario is not None), None)
     if first is None:
         return None
-    sc = scenario_from_dict(first.scenario, source=str(first.path))  # type: ignore[arg-type]  # checked on read
+    sc = first.scenario
     worlds = first.eval_return.shape[1] if first.eval_return is not None else DEFAULT_EVAL_WORLDS
     from pfdrl_cli.limits import check_rollout
 
