@@ -1,3 +1,3 @@
 """pfdrl: personalized federated MADDPG for multi-UAV mobile edge computing."""
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 import pickle
@@ -111,6 +112,8 @@ def test_round_trip_every_field(tmp_path):
     for key in ("pfdrl_version", "torch_version", "numpy_version", "created_utc"):
         assert md[key]
     assert md["numpy_version"] == np.__version__
+    # the log names the installed distribution's version, not a second copy of it
+    assert md["pfdrl_version"] == importlib.metadata.version("pfdrl")
     assert log.topic_counts == {S.STEP_TOPIC: 4 * SC.episode_slots, S.EPISODE_TOPIC: 4, S.TRAIN_TOPIC: 4}
     by_ep = {s["episode"]: s for s in summaries}
     assert [e["episode"] for e in log.episodes()] == [0, 1, 2, 3]
