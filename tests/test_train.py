@@ -389,20 +389,24 @@ def test_a_busy_run_is_refused_before_any_resume_file_is_read_and_the_locks_take
     assert {p: p.read_bytes() for d in dirs for p in sorted(d.iterdir())} == before
 
 
-def test_hover_shaping_adds_gamma_phi_next_minus_phi_to_the_stored_rewards_only(tmp_path: Path, capsys):
-    """`--shaping hover` stores r + gamma Phi(s') - Phi(s) with Phi(s) = hover_reward(s) / (1 - gamma),
-    Phi a function of the stored state alone (Ng et al. 1999); the log keeps eq 7's reward."""
+@pytest.mark.parametrize("horizon", [0, 5])
+def test_hover_shaping_adds_gamma_phi_next_minus_phi_to_the_stored_rewards_only(tmp_path: Path, capsys,
+                                                                                 horizon: int):
+    """`--shaping hover` stores r + gamma Phi(s') - Phi(s) with Phi(s) = hover_reward(s) / (1 - gamma)
+    (shaping_horizon 0) or hover_reward(s) (1 - gamma^H) / (1 - gamma) (H slots of hovering), Phi a
+    function of the stored state alone (Ng et al. 1999); the log keeps eq 7's reward."""
     from safetensors.numpy import load_file
 
     from pfdrl_cli.sim import load_scenario
     from pfdrl_cli.sim import physics as ph
 
     sc, gamma = load_scenario("smoke"), 0.9
+    scale = 1.0 / (1.0 - gamma) if horizon == 0 else sum(gamma**i for i in range(horizon))
     runs = {}
     for shaping in ("none", "hover"):  # 4 episodes = 80 slots < the 100-step warm-up: no update, same actions
         d = tmp_path / shaping
         code, _ = _train(capsys, "--episodes", "4", "--shaping", shaping, "--gamma", str(gamma), "--out", str(d),
-                         "--record", "all")
+                         "--record", "all", "--shaping-horizon", str(horizon))
         assert code == 0
         runs[shaping] = load_file(str(d / "resume.safetensors"))
     a, b = runs["none"], runs["hover"]
@@ -414,13 +418,26 @@ def test_hover_shaping_adds_gamma_phi_next_minus_phi_to_the_stored_rewards_only(
         xy = (state.astype(np.float64) + 1.0) * (sc.area_m / 2.0)
         N = sc.num_uavs
         return ph.hover_reward(xy[:, : 2 * N].reshape(-1, N, 2), xy[:, 2 * N :].reshape(-1, sc.num_users, 2),
-                               sc) / (1.0 - gamma)
+                               sc) * scale
 
     s, s_next = a["buffer.state"][0], a["buffer.next_state"][0]
     expect = a["buffer.reward"][0] + gamma * phi(s_next) - phi(s)
     np.testing.assert_allclose(b["buffer.reward"][0], expect, rtol=0, atol=2e-4)
     assert np.abs(b["buffer.reward"] - a["buffer.reward"]).max() > 1e-2  # the shaping is not ~0 here
     assert np.array_equal(_returns(tmp_path / "none"), _returns(tmp_path / "hover"))  # the log: eq 7
+
+
+def test_shaping_horizon_allows_gamma_1_and_a_forever_potential_does_not():
+    from pfdrl_cli.errors import UsageError
+    from pfdrl_cli.learn.config import LearnerConfig
+
+    assert LearnerConfig(gamma=1.0, shaping_horizon=20).shaping_scale() == 20.0
+    assert LearnerConfig(gamma=0.95).shaping_scale() == pytest.approx(20.0)
+    assert LearnerConfig(gamma=0.5, shaping_horizon=3).shaping_scale() == pytest.approx(1.75)
+    with pytest.raises(UsageError, match="gamma"):
+        LearnerConfig(gamma=1.0)
+    with pytest.raises(UsageError, match="shaping_horizon"):
+        LearnerConfig(shaping_horizon=-1)
 
 
 def test_resume_refuses_a_learner_configured_unlike_the_one_that_trained_the_run(tmp_path: Path):

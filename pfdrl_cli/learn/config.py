@@ -97,6 +97,8 @@ class LearnerConfig:
     shaping: str = knob("hover", "Learner reward: none (eq 7) | hover (eq 7 + gamma Phi(s') - Phi(s), Phi(s) = the "
                         "reward of hovering at s forever; potential-based, so the optimal policy is unchanged).",
                         absent="none")
+    shaping_horizon: int = knob(0, "Slots of hovering the shaping potential counts: Phi(s) = hover(s) (1 - gamma^H) "
+                                "/ (1 - gamma); 0 = forever, hover(s) / (1 - gamma).", absent=0)
     shield: str = knob("map", "Action shield: map (keep moves inside the area, out of safe zones, psi apart) | "
                        "off (the raw actor).", absent="off")
     device: str = knob("cpu", "Torch device: cpu | cuda[:K] (cpu by default, with --resume too: a run does not "
@@ -137,7 +139,7 @@ class LearnerConfig:
             if getattr(self, name) <= 0:
                 _bad(name, getattr(self, name), "> 0")
         for name in ("grad_clip", "actor_reg", "noise_std_start", "noise_std_end", "warmup_steps", "apf_lr",
-                     "prox_mu"):
+                     "prox_mu", "shaping_horizon"):
             if getattr(self, name) < 0:
                 _bad(name, getattr(self, name), ">= 0")
         if not 0.0 <= self.noise_corr < 1.0:
@@ -145,8 +147,9 @@ class LearnerConfig:
         for name in ("gamma", "tau", "alpha", "alpha_init"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 _bad(name, getattr(self, name), "in [0, 1]")
-        if self.shaping != "none" and self.gamma >= 1.0:
-            _bad("gamma", self.gamma, f"< 1 with shaping {self.shaping} (its potential is r / (1 - gamma))")
+        if self.shaping != "none" and self.shaping_horizon == 0 and self.gamma >= 1.0:
+            _bad("gamma", self.gamma, f"< 1 with shaping {self.shaping} and shaping_horizon 0 (the potential is "
+                 "hover / (1 - gamma))")
         if (not isinstance(self.hidden, tuple) or not self.hidden
                 or any(isinstance(h, bool) or not isinstance(h, int) or h <= 0 for h in self.hidden)):
             _bad("hidden", self.hidden, "a non-empty list of positive integers")
@@ -154,6 +157,14 @@ class LearnerConfig:
             _bad("batch_size", self.batch_size, f"<= buffer_size ({self.buffer_size})")
         if self.device not in ("cpu", "mps") and not CUDA_DEVICE.fullmatch(self.device):
             _bad("device", self.device, "cpu, cuda[:K] or mps")
+
+    def shaping_scale(self) -> float:
+        """Phi(s) / hover(s): the discounted slots of hovering the potential counts (shaping hover)."""
+        if self.shaping_horizon == 0:
+            return 1.0 / (1.0 - self.gamma)
+        if self.gamma == 1.0:
+            return float(self.shaping_horizon)
+        return (1.0 - self.gamma**self.shaping_horizon) / (1.0 - self.gamma)
 
     def noise_std(self, episode: int) -> float:
         """Exploration std for a 0-based training episode: linear decay, then constant."""

@@ -171,7 +171,10 @@ class StackedMaddpg:
         (`UavMecEnv.hover_reward`). Phi is the value of hovering at s forever with the users
         standing still, so the critics learn values relative to hovering and a move's gain
         appears in its own reward rather than only in bootstrapped values ~50x its size; the
-        optimal policy of the discounted problem does not change (docs/learners.md).
+        optimal policy of the discounted problem does not change (docs/learners.md). With
+        shaping_horizon H > 0 the potential counts H slots of hovering instead,
+        hover(s) (1 - gamma^H) / (1 - gamma) (`LearnerConfig.shaping_scale`): any potential keeps
+        the optimal policy, and where users move hovering's value does not last forever.
 
         With n_step = k > 1, a transition is stored once its k-slot return is known: (s_t, a_t,
         sum_{i<k} gamma^i r_{t+i}, s_{t+k}, steps = k), rewards after a termination excluded.
@@ -183,9 +186,9 @@ class StackedMaddpg:
         if self.config.shaping == "hover":
             if hover is None or next_hover is None:
                 raise ValueError("shaping 'hover' needs hover and next_hover (UavMecEnv.hover_reward)")
-            gamma = self.config.gamma
+            gamma, scale = self.config.gamma, self.config.shaping_scale()
             alive = 1.0 - np.asarray(terminated, dtype=np.float64)[..., None]
-            phi, next_phi = np.asarray(hover) / (1.0 - gamma), np.asarray(next_hover) / (1.0 - gamma)
+            phi, next_phi = np.asarray(hover) * scale, np.asarray(next_hover) * scale
             reward = np.asarray(reward, dtype=np.float64) + gamma * (alive * next_phi) - phi
         if self.config.n_step == 1:
             self.buffer.add(state, action, reward, next_state, terminated)
