@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from pfdrl_cli.record.schema import episode_summary
+from pfdrl_cli.record.schema import episode_summary, summary_row
 from pfdrl_cli.record.writer import EpisodeBuffer, RunWriter
 from pfdrl_cli.sim import Scenario, UavMecEnv, spawn_env_seeds
 
@@ -96,19 +96,9 @@ def _summary(buf: EpisodeBuffer, e: int, wall_s: float) -> dict[str, Any]:
         buf.energy_flight_j[:T, e],
         buf.energy_compute_j[:T, e],
         buf.violations[:T, e],
+        buf.scenario,
     )
-    return {
-        "episode": int(buf.episodes[e]),
-        "phase": buf.phase,
-        "env_seed": int(buf.env_seeds[e]),
-        "return": s["return"].tolist(),
-        "avg_rate_bps": s["avg_rate_bps"],
-        "energy_j": s["energy_j"].tolist(),
-        "violations": s["violations"].tolist(),
-        "wall_s": wall_s,
-        "slots": T,
-        "steps_recorded": False,
-    }
+    return summary_row(int(buf.episodes[e]), buf.phase, int(buf.env_seeds[e]), s, wall_s, T, False)
 
 
 def aggregate(summaries: list[dict[str, Any]]) -> dict[str, Any]:

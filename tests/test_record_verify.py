@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -118,6 +119,41 @@ def test_altered_reward_is_found(tmp_path):
     assert (r["ok"], r["slot"], r["field"], r["detail"]["index"]) == (False, 13, "reward", [1])
 
 
+def test_summaries_carry_each_uavs_local_return_in_every_record_mode(tmp_path):
+    """`local_return` [N] on /pfdrl/episode is eq 7 with the team mean dropped, summed over slots:
+    equal (to float32 rounding) to the sum from the logged slots, its mean over UAVs the return's,
+    the same with --record summary; verify re-simulates it and finds one altered bit."""
+    from pfdrl_cli.analysis.grid import local_returns
+    from pfdrl_cli.sim import physics as ph
+
+    full, summary = (open_log(_log(tmp_path / f"{r}.mcap", episodes=4, record=r)) for r in ("all", "summary"))
+    local = local_returns(full)
+    assert local is not None and local.shape == (4, SC.num_uavs)
+    np.testing.assert_array_equal(local_returns(summary), local)
+    sc = dataclasses.replace(SC, reward_sharing="local")
+    for i, ep in enumerate(full.episodes()):
+        st = full.steps(ep["episode"])
+        energy = st["energy_flight_j"].astype(np.float64) + st["energy_compute_j"]
+        from_slots = ph.reward(st["rate_bps"].astype(np.float64), energy, st["violations"], sc).sum(axis=0)
+        np.testing.assert_allclose(local[i], from_slots, rtol=0, atol=1e-4)
+        assert np.mean(local[i]) == pytest.approx(np.mean(ep["return"]), rel=1e-12)
+    assert np.ptp(local, axis=1).min() > 1e-3  # the UAVs earn different shares (random policy)
+    assert verify_log(full)["ok"]
+    dst = tmp_path / "altered.mcap"
+    Episode = S.message_classes()["Episode"]
+
+    def edit(topic: str, data: bytes) -> bytes:
+        m = Episode.FromString(data) if topic == S.EPISODE_TOPIC else None
+        if m is not None and m.episode == 1:
+            m.local_return[-1] = float(np.nextafter(m.local_return[-1], np.inf))
+            return m.SerializeToString()
+        return data
+
+    rewrite(tmp_path / "all.mcap", dst, edit)
+    r = verify_episode(open_log(dst), 1)
+    assert (r["ok"], r["slot"], r["field"]) == (False, None, "local_return")
+
+
 def test_cli_verify(tmp_path, capsys):
     src = _log(tmp_path / "run.mcap", policy="nearest")
     assert main(["replay", str(src), "--verify", "--json"]) == 0
@@ -170,3 +206,10 @@ def test_a_log_recorded_on_another_cpu_still_reads_and_verifies_bit_for_bit(caps
     assert main(["replay", str(path), "--verify", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["ok"] and out["verified"] == 1 and out["results"][0]["slots"] == 200
+    from pfdrl_cli.analysis import load_run
+
+    # written before the summaries' local_return: the API says so with NaN, Fig. 3 uses the slots
+    assert np.isnan(load_run(path).summaries["local_return"]).all()
+    from pfdrl_cli.analysis.grid import local_returns
+
+    assert local_returns(log) is not None

@@ -124,6 +124,9 @@ def load_run(path: str | Path) -> Run:
     eps = log.episodes()
     summaries = {k: np.asarray([e[k] for e in eps]) for k in SUMMARY_FIELDS} if eps else \
         {k: np.zeros((0,)) for k in SUMMARY_FIELDS}
+    N = log.scenario.num_uavs  # local_return [K, N]: NaN for the episodes of logs written before the field
+    summaries["local_return"] = np.array([e["local_return"] or [np.nan] * N for e in eps], dtype=np.float64) \
+        if eps else np.zeros((0, N))
     train = _train_arrays(log.train_metrics(), log.scenario.num_uavs)
     eval_episode, eval_return = eval_arrays(log.evaluations(), log.scenario.num_uavs)
     return Run(path=Path(path), scenario=log.scenario, metadata=log.metadata,

@@ -59,6 +59,7 @@ def tables(run: Run) -> dict[str, dict[str, np.ndarray]]:
             "episode": np.repeat(run.episodes, N), "uav": np.tile(np.arange(N), K),
             "return": s["return"].ravel(), "energy_j": s["energy_j"].ravel(), "violations": s["violations"].ravel(),
             "avg_rate_bps": np.repeat(s["avg_rate_bps"], N), "env_seed": np.repeat(s["env_seed"], N),
+            "local_return": s["local_return"].ravel(),
         }
     evs = run._log.evaluations() if run._log is not None else []
     if evs:

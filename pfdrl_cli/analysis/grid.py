@@ -74,17 +74,21 @@ def expand_grid(*, scenarios: list[tuple[str, str, int | None, float | None]], a
 
 
 def local_returns(log: Any) -> np.ndarray | None:
-    """[T, N] each UAV's local return per episode, from the log's slots; None unless every slot is logged.
+    """[T, N] each UAV's local return per episode: the episode summaries' `local_return`, or for a
+    log written before that field, from its slots; None when neither has it for every episode.
 
     Eq 7 as written gives every UAV the team mean of R_n / R_max - E_n / e_max, so per-UAV returns
     differ only by each UAV's own penalty. The local return drops the team mean: the sum over slots
     of UAV n's own term, R_n / R_max - (E^f_n + E^c_n) / e_max - epsilon_n (what `reward_sharing =
-    "local"` pays), from the logged float32 rates and energies. Its mean over UAVs equals the
-    team return's (up to float32 rounding): it splits the same reward by who earned it (Fig. 3).
+    "local"` pays); the summary sums it in float64 as the simulator computed it, the slots give it
+    from the logged float32 rates and energies. Its mean over UAVs equals the team return's (up to
+    rounding): it splits the same reward by who earned it (Fig. 3).
     """
     from pfdrl_cli.sim import physics as ph
 
     episodes = log.episodes()
+    if episodes and all(e.get("local_return") for e in episodes):
+        return np.array([e["local_return"] for e in episodes], dtype=np.float64)
     recorded = set(log.recorded_episodes())
     if not episodes or any(e["episode"] not in recorded for e in episodes):
         return None
@@ -145,7 +149,7 @@ class RunResult:
     violations: np.ndarray  # [T, N]
     wall_s: float
     alpha_trace: np.ndarray | None  # [T, N] learned alpha (apf-maddpg) when recorded
-    local_return: np.ndarray | None = None  # [T, N] per-UAV local return (`local_returns`) when slots were logged
+    local_return: np.ndarray | None = None  # [T, N] per-UAV local return (`local_returns`) when the log holds it
     warmup_episodes: int = 0  # leading training episodes fully inside the learner's warm-up (`_warmup_episodes`)
     eval_episode: np.ndarray | None = None  # [K] training episode of each greedy evaluation, when logged
     eval_return: np.ndarray | None = None  # [K, W, N] per-UAV return on each of the W held-out worlds

@@ -501,6 +501,7 @@ def _episode_dict(m: Any, sc: Scenario) -> dict[str, Any]:
         "avg_rate_bps": float(m.avg_rate_bps),
         "energy_j": list(m.energy_j),
         "violations": [int(v) for v in m.violations],
+        "local_return": list(getattr(m, "local_return", ())),  # logs before the field: none
         "wall_s": float(m.wall_s),
         "slots": int(m.slots),
         "steps_recorded": bool(m.steps_recorded),

@@ -15,11 +15,15 @@ Precision (the only place it is defined; writer, reader and `replay --verify` al
 
 from __future__ import annotations
 
+import dataclasses
 from functools import cache
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+if TYPE_CHECKING:
+    from pfdrl_cli.sim.scenario import Scenario
 
 PACKAGE = "pfdrl"
 PROTO_FILE = "pfdrl/log.proto"
@@ -86,6 +90,9 @@ EPISODE_FIELDS: list[tuple[str, int | str, bool]] = [
     # its actors had trained on (checkpoint ep<trained_episodes>) and its standard evaluation world
     ("trained_episodes", F.TYPE_UINT64, False),
     ("world", F.TYPE_UINT32, False),
+    # [N] each UAV's own term of eq 7 summed over slots (the team mean dropped): who earned the
+    # reward, for Fig. 3 without the slots; logs before it have it empty
+    ("local_return", F.TYPE_DOUBLE, True),
 ]
 TRAIN_FIELDS: list[tuple[str, int | str, bool]] = [
     ("episode", F.TYPE_UINT64, False),
@@ -217,19 +224,44 @@ def episode_summary(
     energy_flight_j: np.ndarray,
     energy_compute_j: np.ndarray,
     violations: np.ndarray,
+    scenario: Scenario,
 ) -> dict[str, Any]:
     """Summaries of one episode from its full-precision [T, N] slot arrays (float64).
 
     One function for the writer and for verification, so both sum in the same order.
+    `local_return` [N] is eq 7 with `reward_sharing = "local"` summed over slots: UAV n's own
+    R_n / R_max - E_n / e_max - epsilon_n, so its mean over UAVs is the team return's.
     """
+    from pfdrl_cli.sim import physics
+
     reward = np.ascontiguousarray(reward, dtype=np.float64)
     rate = np.ascontiguousarray(rate_bps, dtype=np.float64)
     energy = np.ascontiguousarray(energy_flight_j, dtype=np.float64) + np.ascontiguousarray(
         energy_compute_j, dtype=np.float64
     )
+    local = dataclasses.replace(scenario, reward_sharing="local")
     return {
         "return": reward.sum(axis=0),
         "avg_rate_bps": float(rate.mean()) if rate.size else 0.0,
         "energy_j": energy.sum(axis=0),
         "violations": np.asarray(violations, dtype=np.int64).sum(axis=0),
+        "local_return": physics.reward(rate, energy, np.asarray(violations), local).sum(axis=0),
+    }
+
+
+def summary_row(episode: int, phase: str, env_seed: int, summ: dict[str, Any], wall_s: float, slots: int,
+                steps_recorded: bool) -> dict[str, Any]:
+    """An episode's summary as the writer returns it and `RunLog.episodes()` reads it back (JSON types)."""
+    return {
+        "episode": episode,
+        "phase": phase,
+        "env_seed": env_seed,
+        "return": summ["return"].tolist(),
+        "avg_rate_bps": summ["avg_rate_bps"],
+        "energy_j": summ["energy_j"].tolist(),
+        "violations": summ["violations"].tolist(),
+        "local_return": summ["local_return"].tolist(),
+        "wall_s": wall_s,
+        "slots": slots,
+        "steps_recorded": steps_recorded,
     }

@@ -91,13 +91,12 @@ def verify_episode(log: RunLog, episode: int) -> dict[str, Any]:
         keep["reward"].append(reward[0])
         for k in ("rate_bps", "energy_flight_j", "energy_compute_j", "violations"):
             keep[k].append(info[k][0])
-    summ = S.episode_summary(
-        *(
-            np.asarray(keep[k])
-            for k in ("reward", "rate_bps", "energy_flight_j", "energy_compute_j", "violations")
-        )
-    )
-    for name in ("return", "avg_rate_bps", "energy_j", "violations"):
+    arrays = {k: np.asarray(v) for k, v in keep.items()}
+    summ = S.episode_summary(arrays["reward"], arrays["rate_bps"], arrays["energy_flight_j"],
+                             arrays["energy_compute_j"], arrays["violations"], sc)
+    # local_return: logs before the field have none to check
+    checked = ("return", "avg_rate_bps", "energy_j", "violations") + (("local_return",) if ep["local_return"] else ())
+    for name in checked:
         got, want = np.asarray(ep[name]), np.asarray(summ[name])
         if got.shape != want.shape or not np.array_equal(got, want):
             return fail(

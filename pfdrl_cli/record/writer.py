@@ -572,6 +572,7 @@ class RunWriter:
                 buf.energy_flight_j[:T, e],
                 buf.energy_compute_j[:T, e],
                 buf.violations[:T, e],
+                sc,
             )
             msg = Episode(
                 episode=k,
@@ -587,6 +588,7 @@ class RunWriter:
                 steps_recorded=e in step_msgs,
                 trained_episodes=buf.trained_episodes or 0,
                 world=int(buf.worlds[e]),
+                local_return=summ["local_return"].tolist(),
                 **{"return": summ["return"].tolist()},
             )
             when = self._time_of(buf, e, 0) if evaluating else self.episode_log_time(k)
@@ -594,16 +596,7 @@ class RunWriter:
             self.counts[S.EPISODE_TOPIC] += 1
             summaries.append(
                 {
-                    "episode": k,
-                    "phase": buf.phase,
-                    "env_seed": int(buf.env_seeds[e]),
-                    "return": summ["return"].tolist(),
-                    "avg_rate_bps": summ["avg_rate_bps"],
-                    "energy_j": summ["energy_j"].tolist(),
-                    "violations": summ["violations"].tolist(),
-                    "wall_s": wall,
-                    "slots": T,
-                    "steps_recorded": e in step_msgs,
+                    **S.summary_row(k, buf.phase, int(buf.env_seeds[e]), summ, wall, T, e in step_msgs),
                     **({"trained_episodes": buf.trained_episodes, "world": int(buf.worlds[e])} if evaluating else {}),
                 }
             )
