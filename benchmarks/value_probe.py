@@ -12,7 +12,8 @@ on the run's own replay buffer (the fit the critic is trained for). docs/learner
 numbers that made the buffer hold the actor's (unshielded) action.
 
 A run trained with `--shaping hover` learns Q'(s, a) = Q(s, a) - Phi(s) (potential-based
-shaping, Phi(s) = hover_reward(s) / (1 - gamma)); the probe adds Phi(s_t) back before comparing
+shaping, Phi(s) = hover_reward(s) times `LearnerConfig.shaping_scale()`, 1 / (1 - gamma) by
+default); the probe adds Phi(s_t) back before comparing
 with G_t of eq 7's reward (the buffer columns stay in the shaped units the critic is fit to).
 """
 
@@ -41,7 +42,7 @@ def probe(run_dir: Path, envs: int, horizon: int) -> dict[str, float]:
     states, actions, rewards, phi = [], [], [], []
     for _ in range(sc.episode_slots):
         states.append(env.state())
-        phi.append(env.hover_reward() / (1.0 - cfg.gamma) if cfg.shaping == "hover" else np.zeros((envs, N)))
+        phi.append(env.hover_reward() * cfg.shaping_scale() if cfg.shaping == "hover" else np.zeros((envs, N)))
         a = learner.act(obs[None])[0]
         actions.append(a)
         executed = shield_actions(env.uav_xy, a, sc) if cfg.shield == "map" else a

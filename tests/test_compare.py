@@ -64,6 +64,19 @@ def test_tiny_compare_end_to_end_then_skip_then_from(tmp_path: Path, capsys):
     assert (rebuilt / "report.md").is_file()
 
 
+def test_fig3_local_returns_need_no_slots(tmp_path: Path, capsys):
+    """--record summary (the study's mode) keeps each UAV's local return: from the episode summaries."""
+    out = tmp_path / "cmp"
+    assert main(["compare", "--scenario", "smoke", "--preset", "smoke", "--seeds", "1", "--episodes", "3",
+                 "--algos", "maddpg,pf-maddpg", "--record", "summary", "--no-figures",
+                 "--out", str(out), "--json"]) == 0
+    t1 = json.loads(capsys.readouterr().out)["scenarios"]["smoke"]["table1"]["maddpg"]
+    assert t1["per_uav_local_return_gain"] is not None
+    res = read_results(out / "smoke" / "pf-maddpg" / "s0" / "results.json")
+    assert res.local_return is not None and res.local_return.shape == res.returns.shape
+    np.testing.assert_allclose(res.local_return.mean(1), res.returns.mean(1), rtol=1e-5, atol=1e-3)
+
+
 def test_batched_seeds_equal_runs_alone(tmp_path: Path, capsys):
     # 8 episodes of 20 slots: past the smoke preset's 100-step warm-up, so gradient steps, noisy
     # actions from each run's own noise stream and aggregations are all in what is compared

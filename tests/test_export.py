@@ -64,6 +64,7 @@ def test_csv_holds_the_logs_values_at_their_own_precision(tmp_path: Path, capsys
         ep = next(e for e in episodes if e["episode"] == int(r["episode"]))
         value = float(ep["return"][int(r["uav"])])  # float64 in the log: Python's shortest repr
         assert r["return"] == repr(value)
+        assert r["local_return"] == repr(float(ep["local_return"][int(r["uav"])]))
 
 
 def test_float32_text_is_numpys_shortest_round_trip():

@@ -142,6 +142,12 @@ def test_round_trip_every_field(tmp_path):
             energy = (raw["energy_flight_j"][:, e] + raw["energy_compute_j"][:, e]).sum(axis=0)
             assert np.allclose(ep["energy_j"], energy, rtol=1e-15) and ep["energy_j"] == by_ep[k]["energy_j"]
             assert ep["violations"] == raw["violations"][:, e].sum(axis=0).tolist()
+            # each UAV's own eq 7 term summed in float64, exactly the writer's summary
+            e_j = raw["energy_flight_j"][:, e] + raw["energy_compute_j"][:, e]
+            own = (raw["rate_bps"][:, e] / SC.rate_max_bps - e_j / SC.energy_max_j
+                   - SC.penalty * raw["violations"][:, e]).sum(axis=0)
+            assert ep["local_return"] == pytest.approx(own, abs=1e-12)
+            assert ep["local_return"] == by_ep[k]["local_return"]
             assert np.allclose(ep["initial_uav_xy"], uav0[e], atol=S.POSITION_M / 2)
             assert np.allclose(ep["initial_user_xy"], user0[e], atol=S.POSITION_M / 2)
             assert ep["wall_s"] == 0.0  # zeroed by PFDRL_DETERMINISTIC_WALLCLOCK

@@ -153,6 +153,25 @@ def test_summaries_carry_each_uavs_local_return_in_every_record_mode(tmp_path):
     r = verify_episode(open_log(dst), 1)
     assert (r["ok"], r["slot"], r["field"]) == (False, None, "local_return")
 
+    # episodes logged before the field (stripped here) take theirs from the slots, the others
+    # from their summaries; without slots such an episode leaves the run without local returns
+    def strip(episodes: set[int]) -> Callable[[str, bytes], bytes]:
+        def edit(topic: str, data: bytes) -> bytes:
+            m = Episode.FromString(data) if topic == S.EPISODE_TOPIC else None
+            if m is not None and m.episode in episodes:
+                m.ClearField("local_return")
+                return m.SerializeToString()
+            return data
+        return edit
+
+    rewrite(tmp_path / "all.mcap", dst, strip({0, 2}))
+    mixed = open_log(dst)
+    assert [bool(e["local_return"]) for e in mixed.episodes()] == [False, True, False, True]
+    np.testing.assert_allclose(local_returns(mixed), local, rtol=0, atol=1e-4)
+    assert verify_log(mixed)["ok"]
+    rewrite(tmp_path / "summary.mcap", dst, strip({2}))
+    assert local_returns(open_log(dst)) is None
+
 
 def test_cli_verify(tmp_path, capsys):
     src = _log(tmp_path / "run.mcap", policy="nearest")

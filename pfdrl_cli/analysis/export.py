@@ -72,6 +72,7 @@ def tables(run: Run) -> dict[str, dict[str, np.ndarray]]:
             "violations": np.ravel([e["violations"] for e in evs]),
             "avg_rate_bps": np.repeat([e["avg_rate_bps"] for e in evs], N),
             "env_seed": np.repeat([e["env_seed"] for e in evs], N),
+            "local_return": np.ravel([e["local_return"] or [np.nan] * N for e in evs]),
         }
     if run.train:
         tr = run.train

@@ -74,27 +74,29 @@ def expand_grid(*, scenarios: list[tuple[str, str, int | None, float | None]], a
 
 
 def local_returns(log: Any) -> np.ndarray | None:
-    """[T, N] each UAV's local return per episode: the episode summaries' `local_return`, or for a
-    log written before that field, from its slots; None when neither has it for every episode.
+    """[T, N] each UAV's local return per episode: an episode summary's `local_return`, or for an
+    episode logged before that field, the sum from its slots; None when an episode has neither.
 
     Eq 7 as written gives every UAV the team mean of R_n / R_max - E_n / e_max, so per-UAV returns
     differ only by each UAV's own penalty. The local return drops the team mean: the sum over slots
     of UAV n's own term, R_n / R_max - (E^f_n + E^c_n) / e_max - epsilon_n (what `reward_sharing =
     "local"` pays); the summary sums it in float64 as the simulator computed it, the slots give it
     from the logged float32 rates and energies. Its mean over UAVs equals the team return's (up to
-    rounding): it splits the same reward by who earned it (Fig. 3).
+    rounding): it splits the same reward by who earned it (Fig. 3). Per episode, because a run
+    resumed across versions or record modes mixes both kinds.
     """
     from pfdrl_cli.sim import physics as ph
 
     episodes = log.episodes()
-    if episodes and all(e.get("local_return") for e in episodes):
-        return np.array([e["local_return"] for e in episodes], dtype=np.float64)
     recorded = set(log.recorded_episodes())
-    if not episodes or any(e["episode"] not in recorded for e in episodes):
+    if not episodes or any(not e.get("local_return") and e["episode"] not in recorded for e in episodes):
         return None
     sc = dataclasses.replace(log.scenario, reward_sharing="local")
     out = np.empty((len(episodes), sc.num_uavs))
     for i, e in enumerate(episodes):
+        if e.get("local_return"):
+            out[i] = e["local_return"]
+            continue
         st = log.steps(e["episode"])
         energy = st["energy_flight_j"].astype(np.float64) + st["energy_compute_j"]
         out[i] = ph.reward(st["rate_bps"].astype(np.float64), energy, st["violations"], sc).sum(axis=0)

@@ -450,7 +450,8 @@ def render_markdown(report: dict[str, Any], command: str = "", wall_s: float | N
                           "| UAV | return gain [95% CI] | local return gain [95% CI] |", "| --- | --- | --- |"]
                 local, local_ci = t.get("per_uav_local_return_gain"), t.get("per_uav_local_return_gain_ci")
                 for n, x in enumerate(t["per_uav_return_gain"]):
-                    loc = "n/a (not in the logs)" if local is None else f"{_pct(local[n])}{_ci(local_ci[n])}"
+                    loc = ("n/a (no local return in the results)" if local is None
+                           else f"{_pct(local[n])}{_ci(local_ci[n])}")
                     lines.append(f"| {n} | {_pct(x)}{_ci(t['per_uav_return_gain_ci'][n])} | {loc} |")
                 lines.append("")
         if s.get("vs_maddpg"):

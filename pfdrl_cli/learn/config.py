@@ -95,7 +95,8 @@ class LearnerConfig:
     obs_encoding: str = knob("ego", "Network input encoding of o_n: raw (as the paper) | ego (relative to the UAV, "
                              "users sorted by distance).", absent="raw")
     shaping: str = knob("hover", "Learner reward: none (eq 7) | hover (eq 7 + gamma Phi(s') - Phi(s), Phi(s) = the "
-                        "reward of hovering at s forever; potential-based, so the optimal policy is unchanged).",
+                        "reward of hovering at s forever, or for shaping_horizon slots; potential-based, so the "
+                        "optimal policy is unchanged).",
                         absent="none")
     shaping_horizon: int = knob(0, "Slots of hovering the shaping potential counts: Phi(s) = hover(s) (1 - gamma^H) "
                                 "/ (1 - gamma); 0 = forever, hover(s) / (1 - gamma).", absent=0)
@@ -147,6 +148,8 @@ class LearnerConfig:
         for name in ("gamma", "tau", "alpha", "alpha_init"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 _bad(name, getattr(self, name), "in [0, 1]")
+        if self.shaping == "none" and self.shaping_horizon != 0:
+            _bad("shaping_horizon", self.shaping_horizon, "0 with shaping none (it sizes the hover potential)")
         if self.shaping != "none" and self.shaping_horizon == 0 and self.gamma >= 1.0:
             _bad("gamma", self.gamma, f"< 1 with shaping {self.shaping} and shaping_horizon 0 (the potential is "
                  "hover / (1 - gamma))")
