@@ -406,7 +406,7 @@ def test_hover_shaping_adds_gamma_phi_next_minus_phi_to_the_stored_rewards_only(
     for shaping in ("none", "hover"):  # 4 episodes = 80 slots < the 100-step warm-up: no update, same actions
         d = tmp_path / shaping
         code, _ = _train(capsys, "--episodes", "4", "--shaping", shaping, "--gamma", str(gamma), "--out", str(d),
-                         "--record", "all", "--shaping-horizon", str(horizon))
+                         "--record", "all", *(["--shaping-horizon", str(horizon)] if shaping == "hover" else []))
         assert code == 0
         runs[shaping] = load_file(str(d / "resume.safetensors"))
     a, b = runs["none"], runs["hover"]
@@ -438,6 +438,8 @@ def test_shaping_horizon_allows_gamma_1_and_a_forever_potential_does_not():
         LearnerConfig(gamma=1.0)
     with pytest.raises(UsageError, match="shaping_horizon"):
         LearnerConfig(shaping_horizon=-1)
+    with pytest.raises(UsageError, match="shaping_horizon .* with shaping none"):
+        LearnerConfig(shaping="none", shaping_horizon=20)
 
 
 def test_resume_refuses_a_learner_configured_unlike_the_one_that_trained_the_run(tmp_path: Path):
