@@ -562,10 +562,16 @@ def _load_resumed(learner: Learner, runs: list[_Run], sds: list[dict[str, Any]],
 
 
 def _check_shapes(learner: Learner, sd: dict[str, Any], path: Path) -> None:
-    """Each tensor of a resume file has the shape this learner saves for one run. Loading copies a
+    """Each tensor of a resume file has the shape and dtype this learner saves for one run. Loading copies a
     tensor into place through a reshape, so one of another shape but as many elements (a
     transposed weight) would load scrambled instead of failing."""
-    want = {k: tuple(v.shape) for k, v in learner.state_dict().items() if not k.startswith("meta.")}
+    own = {k: v for k, v in learner.state_dict().items() if not k.startswith("meta.")}
+    # and of the dtype it saves: a float where a count belongs (inf, NaN) would fail int() untidily
+    for k, v in {**own, **learner.buffer.state_dict()}.items():
+        if k in sd and sd[k].dtype != v.dtype:
+            raise DataError(f"{path}: {k} is {str(sd[k].dtype).removeprefix('torch.')}, this learner's is "
+                            f"{str(v.dtype).removeprefix('torch.')}")
+    want = {k: tuple(v.shape) for k, v in own.items()}
     want = {k: (1, *s[1:]) if learner.per_run(k) else s for k, s in want.items()}
     if "buffer.size" in sd:  # one run: its buffer fields are [1, size, ...] of the fields' own shapes
         size = sd["buffer.size"]

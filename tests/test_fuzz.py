@@ -21,7 +21,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.errors import InvalidArgument
 from test_hostile import relog, rewrite_resume  # tests/ is on sys.path (no package)
@@ -221,6 +221,10 @@ _resume_edit = st.one_of(
 @settings(max_examples=80, deadline=None, database=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(edit=_resume_edit)
+# a float where a count belongs: int() of inf / NaN raised OverflowError / ValueError past the checks
+@example(edit=("tensor", ("buffer.size", "<f4", [], 1e300)))
+@example(edit=("tensor", ("buffer.size", "<f4", [], float("nan"))))
+@example(edit=("tensor", ("counter.updates", "<f4", [], 1e300)))
 def test_resume_raises_only_pfdrl_errors_on_hostile_resume_files(work, resume_dir, edit):
     """Mutated bytes (caught by the checksum or the layout), and metadata or tensors replaced with
     the checksum recomputed (what a crafted file holds): one-line PfdrlError or an exact load."""

@@ -540,7 +540,7 @@ class StackedMaddpg:
                 self.counters[k] = int(sd[f"counter.{k}"])
             if "buffer.size" in sd:
                 self.buffer.load_state_dict(dict(sd))
-        except (KeyError, RuntimeError) as e:
+        except (KeyError, RuntimeError, ValueError, OverflowError) as e:  # the last two: int() of a NaN / inf count
             raise DataError(f"checkpoint does not match this learner: {e}") from e
 
     @classmethod
