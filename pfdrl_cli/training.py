@@ -566,8 +566,9 @@ def _check_shapes(learner: Learner, sd: dict[str, Any], path: Path) -> None:
     tensor into place through a reshape, so one of another shape but as many elements (a
     transposed weight) would load scrambled instead of failing."""
     own = {k: v for k, v in learner.state_dict().items() if not k.startswith("meta.")}
-    # and of the dtype it saves: a float where a count belongs (inf, NaN) would fail int() untidily
-    for k, v in {**own, **learner.buffer.state_dict()}.items():
+    buffer = learner.buffer.state_dict()  # views of the (empty) buffer: its fields' dtypes and shapes
+    # dtypes first: a float where a count belongs (inf, NaN) would fail int() below untidily
+    for k, v in {**own, **buffer}.items():
         if k in sd and sd[k].dtype != v.dtype:
             raise DataError(f"{path}: {k} is {str(sd[k].dtype).removeprefix('torch.')}, this learner's is "
                             f"{str(v.dtype).removeprefix('torch.')}")
@@ -578,7 +579,7 @@ def _check_shapes(learner: Learner, sd: dict[str, Any], path: Path) -> None:
         if size.ndim != 0 or not 0 <= int(size) <= learner.buffer.capacity:
             raise DataError(f"{path}: buffer.size {size.tolist()} is not a fill level of a buffer of "
                             f"{learner.buffer.capacity} transitions")
-        for k, v in learner.buffer.state_dict().items():
+        for k, v in buffer.items():
             if v.ndim >= 2:
                 want[k] = (1, int(size), *v.shape[2:])
     for k, shape in want.items():
