@@ -474,3 +474,17 @@ def test_a_worker_frees_each_tasks_learner_before_the_next_task(tmp_path: Path):
                          text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip().splitlines()[-1] == "[0, 0]"
+
+
+@pytest.mark.parametrize("scenario, users", [("paper-45", 45), ("iid-30", 30), ("iid-45", 45), ("moving-45", None),
+                                             ("hetero-30", None), ("iid-30x", None)])
+def test_the_papers_table1_column_is_set_against_the_papers_setup_only(scenario, users):
+    """paper-N and iid-N ("M randomly distributed ground users") are the paper's section IV set-up;
+    another geometry with the same user count is not what the paper's Table 1 measured."""
+    from pfdrl_cli.analysis.grid import RunResult
+    from pfdrl_cli.analysis.report import results_users
+
+    cell = Cell(scenario, scenario, None, None, "maddpg", None, 0, 10, "cpu")
+    run = RunResult(cell=cell, path=Path("r.json"), returns=np.zeros((10, 4)), avg_rate_bps=np.zeros(10),
+                    energy_j=np.zeros((10, 4)), violations=np.zeros((10, 4), int), wall_s=1.0, alpha_trace=None)
+    assert results_users({"maddpg": [run]}) == users

@@ -347,13 +347,16 @@ def build_report(results: list[RunResult], convergence: str = "relative") -> dic
 
 
 def results_users(groups: dict[str, list[RunResult]]) -> int | None:
+    """The paper's user count a group's results are set against (its Table 1 column), or None:
+    `--users N` runs, and the presets of the paper's section IV set-up, `paper-N` (hotspots) and
+    `iid-N` ("M randomly distributed ground users")."""
     for runs in groups.values():
         for r in runs:
             if r.cell.users is not None:
                 return int(r.cell.users)
-            sc = r.cell.scenario
-            if sc.startswith("paper-") and sc[6:].isdigit():
-                return int(sc[6:])
+            m = re.fullmatch(r"(?:paper|iid)-(\d+)", r.cell.scenario)
+            if m:
+                return int(m.group(1))
     return None
 
 
