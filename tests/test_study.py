@@ -259,6 +259,20 @@ def test_the_committed_fig4_rerun_gives_docs_alpha_sweep(tmp_path: Path, capsys)
     assert s["algorithms"]["apf-maddpg"]["alpha_final"] == pytest.approx([1.0] * 4, abs=1e-3)
 
 
+def test_the_committed_paper_preset_table1_gives_docs_numbers(tmp_path: Path, capsys):
+    """docs/results.md's Table 1 of `--preset paper` on iid-30 / iid-45, rebuilt from its results
+    files, with the paper's numbers alongside (the iid-N presets are the paper's set-up)."""
+    root = Path(__file__).resolve().parents[1] / "docs" / "results" / "table1-paper-preset"
+    assert main(["compare", "--from", str(root), "--out", str(tmp_path), "--json", "--no-figures"]) == 0
+    scenarios = json.loads(capsys.readouterr().out)["scenarios"]
+    gains = {sc: {b: round(scenarios[sc]["table1"][b]["return_gain"], 3) for b in ("maddpg", "f-maddpg")}
+             for sc in ("iid-30", "iid-45")}
+    assert gains == {"iid-30": {"maddpg": -0.183, "f-maddpg": 1.233}, "iid-45": {"maddpg": 0.035, "f-maddpg": 1.216}}
+    assert scenarios["iid-30"]["paper_table1"]["maddpg"]["return_gain"] == 0.145
+    assert scenarios["iid-45"]["paper_table1"]["maddpg"]["return_gain"] == 0.143
+    assert scenarios["iid-30"]["curve"] == scenarios["iid-45"]["curve"] == "greedy"
+
+
 def test_a_results_file_of_an_unknown_algorithm_is_refused_on_read(tmp_path: Path, capsys):
     path = _synthetic(tmp_path, "f-maddpg", 0, 100.0, 4)
     d = json.loads(path.read_text())
