@@ -276,6 +276,19 @@ def test_the_committed_paper_preset_table1_gives_docs_numbers(tmp_path: Path, ca
     assert scenarios["iid-30"]["curve"] == scenarios["iid-45"]["curve"] == "greedy"
 
 
+def test_the_committed_study_headline_gives_docs_gains(tmp_path: Path, capsys):
+    """docs/results.md's headline part of the study (moving-45, five algorithms, 10 seeds)."""
+    root = Path(__file__).resolve().parents[1] / "docs" / "results" / "study-headline"
+    assert main(["compare", "--from", str(root), "--out", str(tmp_path), "--json", "--no-figures"]) == 0
+    s = json.loads(capsys.readouterr().out)["scenarios"]["moving-45"]
+    gains = {b: round(s["table1"][b]["return_gain"], 3) for b in ("maddpg", "f-maddpg")}
+    assert gains == {"maddpg": 0.117, "f-maddpg": 0.034}
+    assert all(s["table1"][b]["return_gain_ci"][0] > 0 for b in ("maddpg", "f-maddpg"))
+    vs_nearest = s["vs_nearest"]["pf-maddpg"]
+    assert vs_nearest["seeds_above"] == 10 and round(vs_nearest["return_gain"], 3) == 0.030
+    assert sorted(s["algorithms"]) == ["apf-maddpg", "f-maddpg", "fedprox-maddpg", "maddpg", "pf-maddpg"]
+
+
 def test_a_results_file_of_an_unknown_algorithm_is_refused_on_read(tmp_path: Path, capsys):
     path = _synthetic(tmp_path, "f-maddpg", 0, 100.0, 4)
     d = json.loads(path.read_text())
