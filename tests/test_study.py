@@ -242,6 +242,7 @@ def test_a_larger_episodes_trains_finished_cells_on_as_a_fresh_run_of_that_budge
     ("room-probes/g97-moving-45", "moving-45", 0.004, (-0.020, 0.027)),
     ("room-probes/g99h20-coverage-45", "coverage-45", -0.085, (-0.120, -0.059)),
     ("room-probes/h128-moving-45", "moving-45", 0.026, (0.022, 0.029)),
+    ("study-wide", "wide-45", 0.016, (0.016, 0.017)),
 ])
 def test_the_committed_room_results_give_docs_gains_over_nearest(tmp_path: Path, capsys, folder, scenario, gain, ci):
     """docs/results.md's "gain over nearest" figures, rebuilt from the committed results files."""
