@@ -194,6 +194,14 @@ def test_table1_of_a_period_sweep_sets_each_baseline_at_the_proposed_groups_peri
     comm = s["communication"]["groups"]
     assert comm["maddpg"]["comm_bytes"] == 0 and comm["pf-maddpg-agg16"]["comm_bytes"] == 20 * (100 // 16)
     assert comm["f-maddpg-agg4"]["aggregate_every"] == 4
+    # return against communication sets each PF-MADDPG period against F-MADDPG at the same period
+    for period, pf, full in ((4, 110.005, 104.005), (16, 95.005, 90.005)):
+        v = comm[f"pf-maddpg-agg{period}"]["vs_full_averaging"]
+        assert v["baseline"] == f"f-maddpg-agg{period}" and v["return_gain"] == pytest.approx(pf / full - 1)
+        assert v["return_gain_ci"][0] <= v["return_gain"] <= v["return_gain_ci"][1]
+    assert all(comm[lb]["vs_full_averaging"] is None for lb in ("maddpg", "f-maddpg-agg4", "f-maddpg-agg16"))
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "| pf-maddpg-agg16 | 16 |" in md and md.count("gain over F-MADDPG at the same period") == 1
 
 
 def test_a_results_file_without_the_period_field_reads_as_the_learners_own(tmp_path: Path):

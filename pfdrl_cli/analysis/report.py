@@ -21,6 +21,8 @@ from pfdrl_cli.analysis import metrics as mt
 from pfdrl_cli.analysis.grid import RunResult
 from pfdrl_cli.learn.algos import BASELINES, PROPOSED  # the registry's roles in Table 1
 
+FULL_AVERAGING = "f-maddpg"  # eqs 14-15 alone: the baseline that tells what personalisation adds
+
 
 def reference() -> dict[str, Any]:
     return json.loads((resources.files("pfdrl_cli") / "data" / "reference" / "paper.json").read_text())
@@ -273,6 +275,16 @@ def _communication(groups: dict[str, list[RunResult]], stats: dict[str, Any]) ->
                        "comm_bytes": float(np.mean(totals)), "final_return": stats[label]["final_return"]}
     if not any(r["comm_bytes"] > 0 for r in rows.values()):
         return {}
+    # what personalisation adds at each price: the proposed algorithm against full averaging
+    # (F-MADDPG) at the same aggregation period, over the seeds' average returns
+    full = {r["aggregate_every"]: lb for lb, r in rows.items() if r["algo"] == FULL_AVERAGING}
+    for label, r in rows.items():
+        base = full.get(r["aggregate_every"]) if r["algo"] == PROPOSED and r["aggregate_every"] else None
+        r["vs_full_averaging"] = None
+        if base is not None:
+            g, lo, hi = mt.gain_ci(np.array(stats[label]["final_return_per_seed"]),
+                                   np.array(stats[base]["final_return_per_seed"]), "return")
+            r["vs_full_averaging"] = {"baseline": base, "return_gain": g, "return_gain_ci": [lo, hi]}
     return {"groups": rows, "unrecorded": sorted(unrecorded)}
 
 
@@ -492,15 +504,18 @@ def render_markdown(report: dict[str, Any], command: str = "", wall_s: float | N
         if s.get("communication"):
             lines += ["Return against communication (federated bytes up and down, all agents, per run):", "",
                       "| algorithm | aggregation period (update rounds) | federated MB per run | average return "
-                      "[95% CI] | gain over MADDPG [95% CI] |", "| --- | --- | --- | --- | --- |"]
+                      "[95% CI] | gain over MADDPG [95% CI] | gain over F-MADDPG at the same period [95% CI] |",
+                      "| --- | --- | --- | --- | --- | --- |"]
             comm = s["communication"]
             for label, c in sorted(comm["groups"].items(), key=lambda kv: (kv[1]["algo"], kv[1]["comm_bytes"])):
                 p = s.get("vs_maddpg", {}).get(label)
                 gain = "-" if p is None else f"{_pct(p['return_gain'])}{_ci(p['return_gain_ci'])}"
                 period = ("-" if c["comm_bytes"] == 0 else "mixed" if c["aggregate_every"] is None
                           else str(c["aggregate_every"]))
+                vf = c["vs_full_averaging"]
+                over_f = "-" if vf is None else f"{_pct(vf['return_gain'])}{_ci(vf['return_gain_ci'])}"
                 lines.append(f"| {label} | {period} | {c['comm_bytes'] / 1e6:.1f} | {_return(c['final_return'])} "
-                             f"| {gain} |")
+                             f"| {gain} | {over_f} |")
             lines.append("")
             if comm["unrecorded"]:
                 lines += [f"Left out (not every run's results file holds its bytes): {', '.join(comm['unrecorded'])}.",
