@@ -251,6 +251,7 @@ def test_a_larger_episodes_trains_finished_cells_on_as_a_fresh_run_of_that_budge
     ("room-probes/g99h20-coverage-45", "coverage-45", -0.085, (-0.120, -0.059)),
     ("room-probes/h128-moving-45", "moving-45", 0.026, (0.022, 0.029)),
     ("study-wide", "wide-45", 0.016, (0.016, 0.017)),
+    ("study-coverage", "coverage-45", -0.009, (-0.021, 0.002)),
 ])
 def test_the_committed_room_results_give_docs_gains_over_nearest(tmp_path: Path, capsys, folder, scenario, gain, ci):
     """docs/results.md's "gain over nearest" figures, rebuilt from the committed results files."""
@@ -296,6 +297,33 @@ def test_the_committed_study_headline_gives_docs_gains(tmp_path: Path, capsys):
     vs_nearest = s["vs_nearest"]["pf-maddpg"]
     assert vs_nearest["seeds_above"] == 10 and round(vs_nearest["return_gain"], 3) == 0.030
     assert sorted(s["algorithms"]) == ["apf-maddpg", "f-maddpg", "fedprox-maddpg", "maddpg", "pf-maddpg"]
+
+
+def test_the_committed_study_coverage_gives_docs_gains(tmp_path: Path, capsys):
+    """docs/results.md's coverage part (coverage-45, five algorithms, 5 seeds): full averaging
+    ahead of PF-MADDPG, both far ahead of MADDPG."""
+    root = Path(__file__).resolve().parents[1] / "docs" / "results" / "study-coverage"
+    assert main(["compare", "--from", str(root), "--out", str(tmp_path), "--json", "--no-figures"]) == 0
+    s = json.loads(capsys.readouterr().out)["scenarios"]["coverage-45"]
+    gains = {b: (round(p["return_gain"], 3), tuple(round(x, 3) for x in p["return_gain_ci"]))
+             for b, p in s["table1"].items()}
+    assert gains == {"maddpg": (0.362, (0.212, 0.582)), "f-maddpg": (-0.023, (-0.037, -0.009))}
+    assert s["vs_nearest"]["f-maddpg"]["seeds_above"] == 5 and s["vs_nearest"]["pf-maddpg"]["seeds_above"] == 2
+
+
+def test_the_committed_study_comm_gives_docs_gains_at_each_period(tmp_path: Path, capsys):
+    """docs/results.md's comm part: PF-MADDPG against F-MADDPG at each aggregation period, and the
+    bytes each period costs (64 times fewer at period 64 than at period 1)."""
+    root = Path(__file__).resolve().parents[1] / "docs" / "results"
+    assert main(["compare", "--from", str(root / "study-headline"), "--from", str(root / "study-comm"),
+                 "--out", str(tmp_path), "--json", "--no-figures"]) == 0
+    groups = json.loads(capsys.readouterr().out)["scenarios"]["moving-45"]["communication"]["groups"]
+    over_f = {lb: round(g["vs_full_averaging"]["return_gain"], 3) for lb, g in groups.items() if g["vs_full_averaging"]}
+    assert over_f == {"pf-maddpg": 0.034, "pf-maddpg-agg4": 0.028, "pf-maddpg-agg16": 0.079, "pf-maddpg-agg64": 0.021}
+    assert all(g["vs_full_averaging"]["return_gain_ci"][0] > 0 for g in groups.values() if g["vs_full_averaging"])
+    # bytes count whole aggregations: every 64th of a run's update rounds at period 64
+    assert groups["pf-maddpg"]["comm_bytes"] / groups["pf-maddpg-agg64"]["comm_bytes"] == pytest.approx(64, rel=0.01)
+    assert groups["maddpg"]["comm_bytes"] == 0
 
 
 def test_a_results_file_of_an_unknown_algorithm_is_refused_on_read(tmp_path: Path, capsys):
