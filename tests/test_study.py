@@ -327,6 +327,20 @@ def test_the_committed_study_comm_gives_docs_gains_at_each_period(tmp_path: Path
     assert groups["maddpg"]["comm_bytes"] == 0
 
 
+def test_the_committed_study_hetero_gives_docs_gains_at_each_level(tmp_path: Path, capsys):
+    """docs/results.md's hetero part: PF-MADDPG's gain over full averaging at every heterogeneity
+    level of moving-45, and its lead over nearest at h = 1."""
+    root = Path(__file__).resolve().parents[1] / "docs" / "results" / "study-hetero"
+    assert main(["compare", "--from", str(root), "--out", str(tmp_path), "--json", "--no-figures"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    rows = {r["heterogeneity"]: r for r in report["study"]}
+    over_f = {h: round(r["vs"]["f-maddpg"]["return_gain"], 3) for h, r in rows.items()}
+    assert over_f == {0.0: 0.043, 0.35: 0.026, 1.0: 0.04}
+    assert all(r["vs"][b]["return_gain_ci"][0] > 0 for r in rows.values() for b in ("maddpg", "f-maddpg"))
+    near = rows[1.0]["vs_nearest"]
+    assert round(near["return_gain"], 3) == 0.051 and near["return_gain_ci"][0] > 0.035 and near["seeds_above"] == 5
+
+
 def test_a_results_file_of_an_unknown_algorithm_is_refused_on_read(tmp_path: Path, capsys):
     path = _synthetic(tmp_path, "f-maddpg", 0, 100.0, 4)
     d = json.loads(path.read_text())

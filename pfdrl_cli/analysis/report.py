@@ -677,6 +677,7 @@ def _study_figure(plt: Any, study: list[dict[str, Any]], key: str, name: str, ou
     span = max(row[key] for row in study) - min(row[key] for row in study)
     markers = "osD^v<>p"
     for i, base in enumerate(baselines):
+        labelled = False  # one legend entry per baseline: each point carries its scenario's name
         for j, world in enumerate(worlds):
             rows = sorted((row for row in study if base in row["vs"] and row["base"] == world), key=lambda r: r[key])
             if not rows:
@@ -687,7 +688,8 @@ def _study_figure(plt: Any, study: list[dict[str, Any]], key: str, name: str, ou
             err = [[100 * (v["return_gain"] - v["return_gain_ci"][0]) for v in g],
                    [100 * (v["return_gain_ci"][1] - v["return_gain"]) for v in g]]
             ax.errorbar(x, y, yerr=err, marker=markers[j % len(markers)], capsize=3, color=f"C{i}",
-                        label=f"over {base}" + (f", {world}" if len(worlds) > 1 else ""))
+                        label="_nolegend_" if labelled else f"over {base}")
+            labelled = True
             for xi, yi, row in zip(x, y, rows, strict=True):
                 ax.annotate(row["scenario"], (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7)
     ax.axhline(0.0, color="grey", lw=0.8)
