@@ -19,9 +19,10 @@ import numpy as np
 
 from pfdrl_cli.analysis import metrics as mt
 from pfdrl_cli.analysis.grid import RunResult
-from pfdrl_cli.learn.algos import BASELINES, PROPOSED  # the registry's roles in Table 1
+from pfdrl_cli.learn.algos import BASELINES, PROPOSED, algorithm  # the registry's roles in Table 1
 
-FULL_AVERAGING = "f-maddpg"  # eqs 14-15 alone: the baseline that tells what personalisation adds
+# the federated baseline (eqs 14-15 alone, F-MADDPG): the one that tells what personalisation adds
+FULL_AVERAGING = next(b for b in BASELINES if algorithm(b).federated)
 
 
 def reference() -> dict[str, Any]:
