@@ -389,24 +389,27 @@ def test_a_busy_run_is_refused_before_any_resume_file_is_read_and_the_locks_take
     assert {p: p.read_bytes() for d in dirs for p in sorted(d.iterdir())} == before
 
 
-@pytest.mark.parametrize("horizon", [0, 5])
+@pytest.mark.parametrize(("horizon", "discount"), [(0, 0.0), (5, 0.0), (0, 0.99)])
 def test_hover_shaping_adds_gamma_phi_next_minus_phi_to_the_stored_rewards_only(tmp_path: Path, capsys,
-                                                                                 horizon: int):
-    """`--shaping hover` stores r + gamma Phi(s') - Phi(s) with Phi(s) = hover_reward(s) / (1 - gamma)
-    (shaping_horizon 0) or hover_reward(s) (1 - gamma^H) / (1 - gamma) (H slots of hovering), Phi a
-    function of the stored state alone (Ng et al. 1999); the log keeps eq 7's reward."""
+                                                                                 horizon: int, discount: float):
+    """`--shaping hover` stores r + gamma Phi(s') - Phi(s) with Phi(s) = hover_reward(s) / (1 - g)
+    (shaping_horizon 0) or hover_reward(s) (1 - g^H) / (1 - g) (H slots of hovering), g = gamma or
+    the shaping_discount, Phi a function of the stored state alone (Ng et al. 1999); the TD
+    discount stays gamma and the log keeps eq 7's reward."""
     from safetensors.numpy import load_file
 
     from pfdrl_cli.sim import load_scenario
     from pfdrl_cli.sim import physics as ph
 
     sc, gamma = load_scenario("smoke"), 0.9
-    scale = 1.0 / (1.0 - gamma) if horizon == 0 else sum(gamma**i for i in range(horizon))
+    g = discount or gamma
+    scale = 1.0 / (1.0 - g) if horizon == 0 else sum(g**i for i in range(horizon))
     runs = {}
     for shaping in ("none", "hover"):  # 4 episodes = 80 slots < the 100-step warm-up: no update, same actions
         d = tmp_path / shaping
         code, _ = _train(capsys, "--episodes", "4", "--shaping", shaping, "--gamma", str(gamma), "--out", str(d),
-                         "--record", "all", *(["--shaping-horizon", str(horizon)] if shaping == "hover" else []))
+                         "--record", "all", *(["--shaping-horizon", str(horizon)] if shaping == "hover" else []),
+                         *(["--shaping-discount", str(discount)] if shaping == "hover" and discount else []))
         assert code == 0
         runs[shaping] = load_file(str(d / "resume.safetensors"))
     a, b = runs["none"], runs["hover"]
@@ -440,6 +443,20 @@ def test_shaping_horizon_allows_gamma_1_and_a_forever_potential_does_not():
         LearnerConfig(shaping_horizon=-1)
     with pytest.raises(UsageError, match="shaping_horizon .* with shaping none"):
         LearnerConfig(shaping="none", shaping_horizon=20)
+
+
+def test_shaping_discount_sizes_the_potential_apart_from_the_td_discount():
+    from pfdrl_cli.errors import UsageError
+    from pfdrl_cli.learn.config import LearnerConfig
+
+    assert LearnerConfig(gamma=0.95, shaping_discount=0.99).shaping_scale() == pytest.approx(100.0)
+    assert LearnerConfig(gamma=0.95, shaping_discount=0.9, shaping_horizon=2).shaping_scale() == pytest.approx(1.9)
+    assert LearnerConfig(gamma=1.0, shaping_discount=0.5).shaping_scale() == pytest.approx(2.0)  # a finite potential
+    for bad in (-0.1, 1.0):
+        with pytest.raises(UsageError, match="shaping_discount"):
+            LearnerConfig(shaping_discount=bad)
+    with pytest.raises(UsageError, match="shaping_discount .* with shaping none"):
+        LearnerConfig(shaping="none", shaping_discount=0.99)
 
 
 def test_resume_refuses_a_learner_configured_unlike_the_one_that_trained_the_run(tmp_path: Path):

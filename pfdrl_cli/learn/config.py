@@ -100,6 +100,9 @@ class LearnerConfig:
                         absent="none")
     shaping_horizon: int = knob(0, "Slots of hovering the shaping potential counts: Phi(s) = hover(s) (1 - gamma^H) "
                                 "/ (1 - gamma); 0 = forever, hover(s) / (1 - gamma).", absent=0)
+    shaping_discount: float = knob(0.0, "Discount g the shaping potential counts hovering at, in [0, 1): the "
+                                   "potential's gamma becomes g (hover(s) / (1 - g) forever); 0 = gamma. Any "
+                                   "potential keeps the optimal policy; the TD targets keep gamma.", absent=0.0)
     shield: str = knob("map", "Action shield: map (keep moves inside the area, out of safe zones, psi apart) | "
                        "off (the raw actor).", absent="off")
     device: str = knob("cpu", "Torch device: cpu | cuda[:K] (cpu by default, with --resume too: a run does not "
@@ -148,9 +151,13 @@ class LearnerConfig:
         for name in ("gamma", "tau", "alpha", "alpha_init"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 _bad(name, getattr(self, name), "in [0, 1]")
+        if not 0.0 <= self.shaping_discount < 1.0:
+            _bad("shaping_discount", self.shaping_discount, "in [0, 1) (0: gamma)")
+        if self.shaping == "none" and self.shaping_discount != 0:
+            _bad("shaping_discount", self.shaping_discount, "0 with shaping none (it sizes the hover potential)")
         if self.shaping == "none" and self.shaping_horizon != 0:
             _bad("shaping_horizon", self.shaping_horizon, "0 with shaping none (it sizes the hover potential)")
-        if self.shaping != "none" and self.shaping_horizon == 0 and self.gamma >= 1.0:
+        if self.shaping != "none" and self.shaping_horizon == 0 and self.shaping_discount == 0 and self.gamma >= 1.0:
             _bad("gamma", self.gamma, f"< 1 with shaping {self.shaping} and shaping_horizon 0 (the potential is "
                  "hover / (1 - gamma))")
         if (not isinstance(self.hidden, tuple) or not self.hidden
@@ -162,12 +169,14 @@ class LearnerConfig:
             _bad("device", self.device, "cpu, cuda[:K] or mps")
 
     def shaping_scale(self) -> float:
-        """Phi(s) / hover(s): the discounted slots of hovering the potential counts (shaping hover)."""
+        """Phi(s) / hover(s): the discounted slots of hovering the potential counts (shaping hover),
+        at the discount g = shaping_discount (gamma when 0)."""
+        g = self.shaping_discount or self.gamma
         if self.shaping_horizon == 0:
-            return 1.0 / (1.0 - self.gamma)
-        if self.gamma == 1.0:
+            return 1.0 / (1.0 - g)
+        if g == 1.0:
             return float(self.shaping_horizon)
-        return (1.0 - self.gamma**self.shaping_horizon) / (1.0 - self.gamma)
+        return (1.0 - g**self.shaping_horizon) / (1.0 - g)
 
     def noise_std(self, episode: int) -> float:
         """Exploration std for a 0-based training episode: linear decay, then constant."""
