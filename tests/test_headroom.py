@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -115,6 +116,8 @@ def test_cli_table_and_no_planner(capsys):
     (["scenarios", "--headroom", "smoke", "--worlds", "0"], "--worlds must be >= 1"),
     (["scenarios", "--headroom", "smoke", "--horizon", "0"], "--horizon must be >= 1"),
     (["scenarios", "smoke", "--worlds", "3"], "need --headroom"),
+    (["scenarios", "smoke", "--foresight", "none"], "need --headroom"),
+    (["scenarios", "--headroom", "smoke", "--foresight", "users"], "--foresight must be one of moves, none"),
     (["scenarios", "no/such.toml", "--headroom"], "no such file"),
 ])
 def test_bad_input_is_one_usage_line(capsys, argv, needle):
@@ -143,6 +146,35 @@ def test_the_planner_sees_the_users_where_the_simulator_will_put_them():
         env.step(np.zeros((2, sc.num_uavs, 2)))
         if k in h:
             np.testing.assert_array_equal(told[:, list(h).index(k)], env.user_xy)
+
+
+def _planned(sc, foresight: str, worlds: int = 3) -> np.ndarray:
+    cfg = hr.PlannerConfig(foresight=foresight)
+    return next(ev["returns"] for ev in hr.planner_batch(sc, hr.world_seeds(worlds), cfg) if ev["kind"] == "returns")
+
+
+def test_a_planner_without_foresight_plans_on_the_users_where_they_stand():
+    """With the users standing still, knowing their moves tells nothing: both planners fly the
+    same plans. With users that move (smoke's random walks) the told planner does better."""
+    still = dataclasses.replace(SMOKE, user_speed_max_mps=0.0)
+    np.testing.assert_array_equal(_planned(still, "none"), _planned(still, "moves"))
+    env = UavMecEnv(SMOKE, 2, seed=EVAL_SEED)
+    env.reset(env_seeds=hr.world_seeds(2))
+    env.step(np.zeros((2, SMOKE.num_uavs, 2)))
+    standing = hr._standing_users(env, np.array([1, 4, 9]))
+    assert standing.shape == (2, 3, SMOKE.num_users, 2)
+    for j in range(3):
+        np.testing.assert_array_equal(standing[:, j], env.user_xy)
+    told, blind = _planned(SMOKE, "moves", 4), _planned(SMOKE, "none", 4)
+    assert not np.array_equal(told, blind) and told.mean() > blind.mean()
+
+
+def test_cli_foresight_none_is_recorded_and_labelled(capsys):
+    assert main(["scenarios", "--headroom", "smoke", "--worlds", "2", "--foresight", "none", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)["scenarios"]["smoke"]
+    assert res["planner"]["foresight"] == "none"
+    assert main(["scenarios", "--headroom", "smoke", "--worlds", "2", "--foresight", "none"]) == 0
+    assert "planner (no foresight)" in capsys.readouterr().out
 
 
 def test_ladder_reports_progress_up_to_its_total_then_the_result():

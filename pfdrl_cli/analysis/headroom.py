@@ -27,6 +27,11 @@ of a plan are evaluated at `eval_points` slots spread over the horizon (each sta
 slots since the previous one); its moves are predicted with the area clip only, and each flown
 slot goes through the map shield (`pfdrl_cli.sim.shield`) as learned policies' actions do. All
 candidate plans of all worlds are evaluated in one batched `physics.serve` call per UAV and pass.
+
+`foresight = "none"` plans with the users where they stand at each planning instead of where
+they will be: what a policy that sees only positions (o_n, section III-A-1) can plan on. The gap
+between the two planners is the room that only knowing the users' moves opens; the ladder's
+`planner` rung is the told one.
 """
 
 from __future__ import annotations
@@ -48,6 +53,7 @@ from pfdrl_cli.sim.shield import shield_actions
 
 BASELINES = ("random", "hover", "nearest")
 RUNGS = (*BASELINES, "planner", "upper_bound")
+FORESIGHTS = ("moves", "none")  # PlannerConfig.foresight
 DEFAULT_WORLDS = 16
 # The random policy's stream, as `pfdrl evaluate --policy random --seed S` draws it.
 _POLICY_STREAM = 0x706F6C
@@ -64,6 +70,7 @@ class PlannerConfig:
     speeds: tuple[float, ...] = (0.2, 0.5, 1.0)  # fractions of v_max
     eval_points: int = 10  # slots of the horizon at which a plan's rates are computed
     worlds_per_batch: int = 16  # worlds planned together (memory: ~K * eval_points * M * N floats per world)
+    foresight: str = "moves"  # moves: told the users' pre-drawn moves | none: plans on the users where they stand
 
 
 def default_horizon(sc: Scenario) -> int:
@@ -167,7 +174,7 @@ def planner_batch(sc: Scenario, env_seeds: np.ndarray, cfg: PlannerConfig) -> It
         if t % cfg.replan_every == 0:
             H = min(horizon, T - t)
             h, weight = _eval_slots(H, cfg.eval_points)
-            users = _future_users(env, t, h, sc)
+            users = _future_users(env, t, h, sc) if cfg.foresight == "moves" else _standing_users(env, h)
             for _ in range(cfg.rounds + (t == 0)):
                 for n in range(N):
                     cand = np.concatenate([np.broadcast_to(menu_a, (E,) + menu_a.shape), act[:, None, n]], axis=1)
@@ -197,6 +204,12 @@ def _future_users(env: UavMecEnv, t: int, h: np.ndarray, sc: Scenario) -> np.nda
             out[:, j] = u
             j += 1
     return out
+
+
+def _standing_users(env: UavMecEnv, h: np.ndarray) -> np.ndarray:
+    """[E, P, M, 2] the users where they are now, at each of the P evaluation slots (no foresight)."""
+    u = np.array(env.user_xy)
+    return np.repeat(u[:, None], len(h), axis=1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -267,7 +280,8 @@ def ladder(sc: Scenario, *, worlds: int = DEFAULT_WORLDS, seed: int = EVAL_SEED,
         gain = (per_world["planner"] - per_world["nearest"]) / abs(near)
         g, glo, ghi = mean_ci(gain)
         result["planner_gain_over_nearest"] = {"mean": g, "ci_low": glo, "ci_high": ghi}
-        result["planner"] = {"horizon": horizon, "replan_every": planner.replan_every, "rounds": planner.rounds,
+        result["planner"] = {"horizon": horizon, "foresight": planner.foresight,
+                             "replan_every": planner.replan_every, "rounds": planner.rounds,
                              "directions": planner.directions, "speeds": list(planner.speeds),
                              "eval_points": planner.eval_points}
     yield {"kind": "ladder", "result": result}
@@ -281,6 +295,6 @@ def run_ladder(sc: Scenario, **kwargs: Any) -> dict[str, Any]:
     raise AssertionError("ladder ended without a result")  # pragma: no cover
 
 
-__all__ = ["BASELINES", "DEFAULT_WORLDS", "EVAL_SEED", "PlannerConfig", "RUNGS", "baseline_returns",
+__all__ = ["BASELINES", "DEFAULT_WORLDS", "EVAL_SEED", "FORESIGHTS", "PlannerConfig", "RUNGS", "baseline_returns",
            "default_horizon", "ladder", "mean_ci", "plan_menu", "planner_batch", "run_ladder", "upper_bound",
            "world_seeds"]

@@ -10,7 +10,10 @@ and nearest; of a planner that knows each world's future and plans with eqs 1-7 
 long enough to cross the area (a LOWER bound on the optimum: it is the return of actions
 actually flown); and the analytic UPPER bound (every UAV at R_max with zero energy, T per
 episode). 95% confidence intervals are over the worlds. The planner takes about a minute of
-CPU per scenario at 16 worlds (8 min for every preset); --no-planner skips it.
+CPU per scenario at 16 worlds (8 min for every preset); --no-planner skips it. With
+--foresight none the planner plans on the users where they stand instead of where they will be,
+as a policy that sees only positions can: the gap to the told planner is the room that only
+knowing the users' moves opens.
 """
 
 from __future__ import annotations
@@ -47,14 +50,21 @@ def command(
         None, "--horizon", help="With --headroom: the planner's horizon in slots. "
         "[default: the time to fly the area's side at half speed]"
     ),
+    foresight: str = typer.Option(
+        "moves", "--foresight", metavar="moves|none", help="With --headroom: what the planner knows of the users: "
+        "moves (their pre-drawn moves, the ladder's lower bound on the optimum) | none (it plans on the users where "
+        "they stand, as a policy that sees only positions can)."
+    ),
     json_out: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
 ) -> None:
-    from pfdrl_cli.analysis.headroom import DEFAULT_WORLDS
+    from pfdrl_cli.analysis.headroom import DEFAULT_WORLDS, FORESIGHTS
     from pfdrl_cli.errors import UsageError
     from pfdrl_cli.sim import load_scenario, preset_names
 
-    if not headroom and (worlds is not None or no_planner or horizon is not None):
-        raise UsageError("--worlds, --no-planner and --horizon need --headroom")
+    if not headroom and (worlds is not None or no_planner or horizon is not None or foresight != "moves"):
+        raise UsageError("--worlds, --no-planner, --horizon and --foresight need --headroom")
+    if foresight not in FORESIGHTS:
+        raise UsageError(f"--foresight must be one of {', '.join(FORESIGHTS)}, got {foresight!r}")
     if worlds is not None:
         check_range(worlds, "--worlds", lo=1, hi=10_000)
     if horizon is not None:
@@ -62,7 +72,7 @@ def command(
     scenarios = [load_scenario(n) for n in ([name] if name is not None else preset_names())]
     if headroom:
         _headroom(scenarios, worlds=worlds or DEFAULT_WORLDS, planner=not no_planner, horizon=horizon,
-                  json_out=json_out)
+                  foresight=foresight, json_out=json_out)
         return
     if json_out:
         print_json({sc.name: sc.to_dict() for sc in scenarios})
@@ -86,10 +96,11 @@ def _placement(sc: Any) -> str:
     return f"{sc.heterogeneity:.0%} in{moving} hotspots"
 
 
-def _headroom(scenarios: list[Any], *, worlds: int, planner: bool, horizon: int | None, json_out: bool) -> None:
+def _headroom(scenarios: list[Any], *, worlds: int, planner: bool, horizon: int | None, foresight: str,
+              json_out: bool) -> None:
     from pfdrl_cli.analysis.headroom import EVAL_SEED, PlannerConfig, ladder
 
-    cfg = PlannerConfig(horizon=horizon) if planner else None
+    cfg = PlannerConfig(horizon=horizon, foresight=foresight) if planner else None
     results: dict[str, Any] = {}
     t0 = time.perf_counter()
     for sc in scenarios:
@@ -130,6 +141,9 @@ def render_table(results: dict[str, Any], *, worlds: int, seed: int) -> Table:
             ret = f"{r['mean']:.1f}"
             if rung != "upper_bound":
                 ret += f" ± {(r['ci_high'] - r['ci_low']) / 2:.1f}"
-            table.add_row(name if i == 0 else "", rung.replace("_", " "), ret, f"{r['of_bound']:.2f}", vs,
+            label = rung.replace("_", " ")
+            if rung == "planner" and res["planner"]["foresight"] == "none":
+                label += " (no foresight)"
+            table.add_row(name if i == 0 else "", label, ret, f"{r['of_bound']:.2f}", vs,
                           end_section=rung == "upper_bound")
     return table
