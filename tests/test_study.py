@@ -251,6 +251,9 @@ def test_a_larger_episodes_trains_finished_cells_on_as_a_fresh_run_of_that_budge
     ("room-probes/g99h20-coverage-45", "coverage-45", -0.085, (-0.120, -0.059)),
     ("room-probes/h128-moving-45", "moving-45", 0.026, (0.022, 0.029)),
     ("room-probes/g99e600-moving-45", "moving-45", -0.043, (-0.067, -0.021)),
+    ("room-probes/e600-moving-45", "moving-45", 0.036, (0.028, 0.047)),
+    ("room-probes/sd99-coverage-45", "coverage-45", -0.039, (-0.055, -0.023)),
+    ("room-probes/sd99-moving-45", "moving-45", -0.247, (-0.295, -0.199)),
     ("study-wide", "wide-45", 0.016, (0.016, 0.017)),
     ("study-coverage", "coverage-45", -0.009, (-0.021, 0.002)),
 ])
