@@ -118,6 +118,7 @@ def test_cli_table_and_no_planner(capsys):
     (["scenarios", "smoke", "--worlds", "3"], "need --headroom"),
     (["scenarios", "smoke", "--foresight", "none"], "need --headroom"),
     (["scenarios", "--headroom", "smoke", "--foresight", "users"], "--foresight must be one of moves, none"),
+    (["scenarios", "--headroom", "smoke", "--foresight", "none", "--no-planner"], "which --no-planner skips"),
     (["scenarios", "no/such.toml", "--headroom"], "no such file"),
 ])
 def test_bad_input_is_one_usage_line(capsys, argv, needle):

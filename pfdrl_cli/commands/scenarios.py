@@ -65,6 +65,8 @@ def command(
         raise UsageError("--worlds, --no-planner, --horizon and --foresight need --headroom")
     if foresight not in FORESIGHTS:
         raise UsageError(f"--foresight must be one of {', '.join(FORESIGHTS)}, got {foresight!r}")
+    if no_planner and foresight != "moves":
+        raise UsageError("--foresight sets the planner, which --no-planner skips: give one of them")
     if worlds is not None:
         check_range(worlds, "--worlds", lo=1, hi=10_000)
     if horizon is not None:
