@@ -257,6 +257,7 @@ def test_a_larger_episodes_trains_finished_cells_on_as_a_fresh_run_of_that_budge
     ("room-probes/g98-coverage-45", "coverage-45", 0.060, (0.040, 0.079)),
     ("room-probes/g98-moving-45", "moving-45", -0.035, (-0.046, -0.019)),
     ("room-probes/g98-wide-45", "wide-45", 0.003, (0.001, 0.006)),
+    ("room-probes/g90-moving-45", "moving-45", -0.041, (-0.046, -0.038)),
     ("study-wide", "wide-45", 0.016, (0.016, 0.017)),
     ("study-coverage", "coverage-45", -0.009, (-0.021, 0.002)),
 ])
