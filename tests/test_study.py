@@ -269,6 +269,16 @@ def test_the_committed_room_results_give_docs_gains_over_nearest(tmp_path: Path,
     assert round(v["return_gain"], 3) == gain and tuple(round(x, 3) for x in v["return_gain_ci"]) == ci
 
 
+def test_the_committed_gamma_098_probes_give_docs_gain_over_full_averaging(tmp_path: Path, capsys):
+    """docs/results.md: at gamma 0.98 on coverage-45 PF-MADDPG leads F-MADDPG by +23.4% [+19.3, +27.4]."""
+    root = Path(__file__).resolve().parents[1] / "docs" / "results" / "room-probes"
+    assert main(["compare", "--from", str(root / "g98-coverage-45"), "--from", str(root / "g98f-coverage-45"),
+                 "--out", str(tmp_path), "--json", "--no-figures"]) == 0
+    v = json.loads(capsys.readouterr().out)["scenarios"]["coverage-45"]["table1"]["f-maddpg"]
+    assert round(v["return_gain"], 3) == 0.234
+    assert tuple(round(x, 3) for x in v["return_gain_ci"]) == (0.193, 0.274)
+
+
 def test_the_committed_fig4_rerun_gives_docs_alpha_sweep(tmp_path: Path, capsys):
     """docs/results.md's Fig. 4 at the corrected alpha, rebuilt from its results files."""
     root = Path(__file__).resolve().parents[1] / "docs" / "results" / "fig4-every-update"
