@@ -175,6 +175,8 @@ class StackedMaddpg:
         shaping_horizon H > 0 the potential counts H slots of hovering instead,
         hover(s) (1 - gamma^H) / (1 - gamma) (`LearnerConfig.shaping_scale`): any potential keeps
         the optimal policy, and where users move hovering's value does not last forever.
+        shaping_discount g > 0 counts the potential at g instead of gamma (hover(s) / (1 - g));
+        the stored reward's gamma Phi(s') keeps the TD discount gamma.
 
         With n_step = k > 1, a transition is stored once its k-slot return is known: (s_t, a_t,
         sum_{i<k} gamma^i r_{t+i}, s_{t+k}, steps = k), rewards after a termination excluded.
