@@ -172,7 +172,7 @@ def rollout_time(sc, record: str, episodes: int, envs: int) -> tuple[float, floa
             w.write_episodes = timed  # type: ignore[method-assign]
             for _ in run_policy_episodes(
                 sc,
-                lambda o: POLICIES["nearest"](o, sc, rng),
+                lambda o, t: POLICIES["nearest"](o, sc, rng),
                 episodes=episodes,
                 num_envs=envs,
                 seed=0,

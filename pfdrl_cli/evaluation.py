@@ -26,7 +26,7 @@ class TrainedPolicy:
     algo: str
     seed: int
     checkpoint: str
-    policy: Any  # obs [E, N, obs_dim] -> action [E, N, 2] float32
+    policy: Any  # (obs [E, N, obs_dim], slot t) -> action [E, N, 2] float32
     config: dict[str, Any]
 
 
@@ -60,7 +60,7 @@ def load_trained_policy(path: Path, checkpoint: str | None = None) -> TrainedPol
         policy = greedy_policy(sd)
         if learner.get("shield", stored_absent({})["shield"]) == "map":  # runs from before the shield have none
             policy = shielded(policy, sc)
-        policy(np.zeros((1, sc.num_uavs, sc.obs_dim)))
+        policy(np.zeros((1, sc.num_uavs, sc.obs_dim)), 0)
     except (IndexError, KeyError, RuntimeError, TypeError, ValueError) as e:
         why = " ".join(str(e).split())[:300]
         raise DataError(f"{path}: checkpoint {name} does not fit the logged scenario or is not a pfdrl actor "

@@ -19,7 +19,9 @@ from pfdrl_cli.record.schema import episode_summary, summary_row
 from pfdrl_cli.record.writer import EpisodeBuffer, RunWriter
 from pfdrl_cli.sim import Scenario, UavMecEnv, spawn_env_seeds
 
-PolicyFn = Callable[[np.ndarray], np.ndarray]
+# policy_fn(obs [E, N, obs_dim], t) -> actions [E, N, 2]: t is the slot (0-based) the action is for,
+# which only time-aware policies (a learner with time_input slot) read
+PolicyFn = Callable[[np.ndarray, int], np.ndarray]
 
 # The standard evaluation worlds: world i is episode i of run seed EVAL_SEED, far from the seeds
 # training runs use (0, 1, 2, ...), so no policy has trained on them. Every measurement that
@@ -47,7 +49,7 @@ def run_policy_episodes(
     first_episode: int = 0,
     trained_episodes: int | None = None,
 ) -> Iterator[dict[str, Any]]:
-    """Roll `policy_fn(obs [E, N, obs_dim]) -> actions [E, N, 2]` out for `episodes` episodes.
+    """Roll `policy_fn(obs [E, N, obs_dim], t) -> actions [E, N, 2]` out for `episodes` episodes.
 
     `trained_episodes` K: the rollout is a greedy evaluation during training, logged as the
     evaluations after K training episodes (episode i is world i: `EpisodeBuffer.begin`).
@@ -75,8 +77,8 @@ def run_policy_episodes(
         t0 = time.perf_counter()
         obs = env.reset(env_seeds=batch_seeds)
         buf.begin(numbers, batch_seeds, phase, env.uav_xy, env.user_xy, trained_episodes=trained_episodes)
-        for _ in range(sc.episode_slots):
-            action = np.asarray(policy_fn(obs), dtype=np.float32)
+        for t in range(sc.episode_slots):
+            action = np.asarray(policy_fn(obs, t), dtype=np.float32)
             obs, reward, _, info = env.step(action)
             buf.add(action, reward, info, env.uav_xy, env.user_xy)
         wall_s = time.perf_counter() - t0

@@ -237,7 +237,8 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
         for r in runs:
             locks.append(RunLock(r.run_dir).__enter__())
         env = UavMecEnv(sc, num_envs=R * E, seed=0)  # episode seeds always come from the runs
-        learner: Learner = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=list(spec.seeds))
+        learner: Learner = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=list(spec.seeds),
+                                         episode_slots=sc.episode_slots)
         env_steps = _resume(learner, runs) if spec.resume else 0
         for r in runs:
             writers.append(RunWriter(
@@ -269,12 +270,12 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
             for r, b in zip(runs, buffers, strict=True):
                 sl = slice(r.index * E, (r.index + 1) * E)
                 b.begin(np.arange(first, first + E), seeds[sl], "train", env.uav_xy[sl], env.user_xy[sl])
-            for _ in range(sc.episode_slots):
+            for t in range(sc.episode_slots):
                 obs4 = obs.reshape(R, E, N, -1)
                 if learner.warming_up(env_steps):
-                    action = learner.act(obs4, generator=[r.noise_rng for r in runs], uniform=True)
+                    action = learner.act(obs4, generator=[r.noise_rng for r in runs], uniform=True, slot=t)
                 else:
-                    action = learner.act(obs4, noise_std, generator=[r.noise_rng for r in runs])
+                    action = learner.act(obs4, noise_std, generator=[r.noise_rng for r in runs], slot=t)
                 if not np.isfinite(action).all():
                     raise RunFailure(f"training diverged at episode {first}: non-finite actions; "
                                      f"last good checkpoint: {runs[0].last_checkpoint or 'none'}")
@@ -296,7 +297,7 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
                                 next_state.reshape(R, E, -1), info["terminated"].reshape(R, E),
                                 info["truncated"].reshape(R, E),
                                 None if hover is None else hover.reshape(R, E, N),
-                                None if next_hover is None else next_hover.reshape(R, E, N))
+                                None if next_hover is None else next_hover.reshape(R, E, N), slot=t)
                 hover = next_hover
                 state = next_state
                 env_steps += 1

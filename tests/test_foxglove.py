@@ -30,7 +30,7 @@ DATA = Path(__file__).parent / "data"
 JSON_SCENE_LOG = DATA / "smoke-nearest-seed3-foxglove-json.mcap"
 
 
-def _nearest(obs: np.ndarray) -> np.ndarray:
+def _nearest(obs: np.ndarray, t: int) -> np.ndarray:
     return POLICIES["nearest"](obs, SC, None)
 
 

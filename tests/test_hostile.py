@@ -573,7 +573,7 @@ def test_info_and_replay_show_a_logs_control_characters_as_escapes(run: Path, tm
     rng = np.random.default_rng(0)
     with RunWriter(path, scenario=src.scenario, algo="hover", seed=0, config={"command": EVIL},
                    command=EVIL) as w:
-        for _ in run_policy_episodes(src.scenario, lambda o: POLICIES["hover"](o, src.scenario, rng), episodes=1,
+        for _ in run_policy_episodes(src.scenario, lambda o, t: POLICIES["hover"](o, src.scenario, rng), episodes=1,
                                      num_envs=1, seed=0, writer=w, phase=EVIL):
             pass
     shown = EVIL.replace("\x1b", "\\x1b").replace("\x07", "\\x07").replace("\u202e", "\\u202e").replace(

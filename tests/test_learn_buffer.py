@@ -173,9 +173,9 @@ def test_user_orders_are_recomputed_on_load_and_wide_worlds_use_int16() -> None:
     assert buf.derived["order"].dtype == torch.int16 and int(buf.derived["order"].max()) == M - 1
     for m, dtype in ((256, torch.uint8), (257, torch.int16)):  # uint8 holds indices up to 255
         assert ego_buffer(1, 1, N, m).derived["order"].dtype == dtype
-    # the benchmarks' memory formula is the allocation: 4 B per float field, 2 B per int16 order
+    # the benchmarks' memory formula is the allocation: 4 B per float field (slot included), 2 B per int16 order
     S = 2 * N + 2 * M
-    assert ReplayBuffer.bytes_per_transition(S, N, buf.hooks) == 4 * (2 * S + 3 * N + 2) + 2 * 2 * N * M
+    assert ReplayBuffer.bytes_per_transition(S, N, buf.hooks) == 4 * (2 * S + 3 * N + 3) + 2 * 2 * N * M
     assert buf.nbytes == R * 40 * ReplayBuffer.bytes_per_transition(S, N, buf.hooks)
     plain = ReplayBuffer(R, 40, S, N)
     assert plain.nbytes == R * 40 * ReplayBuffer.bytes_per_transition(S, N)

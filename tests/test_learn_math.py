@@ -18,6 +18,7 @@ from pfdrl_cli.sim import physics
 N, M = 3, 4  # 3 agents exercise the joint-action masking better than 2
 OBS_INDEX = physics.observation_index(N, M)
 S = 2 * N + 2 * M
+T = 20  # the episode length time_input slot measures t against
 
 
 def make(seeds: tuple[int, ...] = (0,), fill: int = 300, data_seed: int = 7, **kw: object) -> StackedMaddpg:
@@ -25,13 +26,17 @@ def make(seeds: tuple[int, ...] = (0,), fill: int = 300, data_seed: int = 7, **k
     # and raw inputs unless a test asks for another encoding.
     cfg = LearnerConfig.from_preset("smoke", **{"warmup_steps": 0, "update_every": 1, "hidden": (16, 16),
                                                "shaping": "none", "obs_encoding": "raw", **kw})
-    learner = StackedMaddpg(cfg, OBS_INDEX, S, seeds=seeds)
+    learner = StackedMaddpg(cfg, OBS_INDEX, S, seeds=seeds, episode_slots=T)
     rng = np.random.default_rng(data_seed)
     R = len(seeds)
     if not fill:
         return learner
     one = (rng.uniform(-1, 1, (fill, S)), rng.uniform(-1, 1, (fill, N, 2)), rng.normal(size=(fill, N)),
            rng.uniform(-1, 1, (fill, S)), rng.uniform(size=fill) < 0.1)
+    if learner.time:  # transitions at every slot 0 .. T - 1, each with a one-step or a k-step next state
+        learner.buffer.add(*(np.broadcast_to(x, (R,) + x.shape) for x in one), rng.integers(1, 3, (R, fill)),
+                           rng.integers(0, T, (R, fill)))
+        return learner
     learner.observe(*(np.broadcast_to(x, (R,) + x.shape) for x in one))  # the same data in every run
     return learner
 
@@ -67,17 +72,24 @@ def hand_ego(o: torch.Tensor) -> torch.Tensor:
 
 
 def hand_losses(sd: dict[str, torch.Tensor], batch: Batch, gamma: float, r: int = 0,
-                actor_reg: float = 0.0, encoding: str = "raw") -> tuple[list[float], list[float]]:
+                actor_reg: float = 0.0, encoding: str = "raw", timed: bool = False) -> tuple[list[float], list[float]]:
     """Eqs 9-11 with a loop over agents, from the state dict alone (plus openai/maddpg's p_reg).
 
     With the ego encoding, actor n and critic n both see encode(o_n) instead of o_n and s, and
-    critic n's action input is own first: (a_n, a_j for j != n in index order).
+    critic n's action input is own first: (a_n, a_j for j != n in index order). `timed`
+    (time_input slot): every actor and critic input also ends with t / T, the state's slot t and
+    next state's t + steps (a k-step target: gamma^k).
     """
-    s, a, rew, s2, term = (t[r] for t in (batch.state, batch.action, batch.reward, batch.next_state, batch.terminated))
+    s, a, rew, s2, term, steps = (t[r] for t in (batch.state, batch.action, batch.reward, batch.next_state,
+                                                 batch.terminated, batch.steps))
     idx = torch.as_tensor(OBS_INDEX)
     enc = hand_ego if encoding == "ego" else (lambda o: o)
     obs = [enc(s[:, idx[j]]) for j in range(N)]
     obs2 = [enc(s2[:, idx[j]]) for j in range(N)]
+    if timed:
+        t, t2 = (batch.slot[r] / T)[:, None], ((batch.slot[r] + steps) / T)[:, None]
+        obs, obs2 = [torch.cat([o, t], 1) for o in obs], [torch.cat([o, t2], 1) for o in obs2]
+        s, s2 = torch.cat([s, t], 1), torch.cat([s2, t2], 1)
     a2 = [torch.tanh(mlp(layer_params(sd, "actor.target", r, j), obs2[j])) for j in range(N)]
     critic, actor = [], []
     for n in range(N):
@@ -87,7 +99,7 @@ def hand_losses(sd: dict[str, torch.Tensor], batch: Batch, gamma: float, r: int 
             return [acts[n]] + [acts[j] for j in range(N) if j != n] if encoding == "ego" else acts
 
         q2 = mlp(layer_params(sd, "critic.target", r, n), torch.cat([view2, *joint(a2)], 1))[:, 0]
-        y = rew[:, n] + gamma * (1 - term) * q2  # eq 9
+        y = rew[:, n] + gamma**steps * (1 - term) * q2  # eq 9 (k-step: gamma^k)
         q = mlp(layer_params(sd, "critic.eval", r, n), torch.cat([view, *joint([a[:, j] for j in range(N)])], 1))[:, 0]
         critic.append(float(((y - q) ** 2).mean()))  # eq 10
         acts = [a[:, j] for j in range(N)]
@@ -106,15 +118,18 @@ def sample(learner: StackedMaddpg, seed: int = 3) -> tuple[Batch, dict[str, torc
     return batch, learner._prepare(batch)
 
 
-@pytest.mark.parametrize("encoding", ["raw", "ego"])
-def test_critic_and_actor_losses_equal_eqs_9_to_11_per_agent(encoding: str) -> None:
-    learner = make(seeds=(0, 1), obs_encoding=encoding)
+@pytest.mark.parametrize(("encoding", "time_input"), [("raw", "none"), ("ego", "none"), ("raw", "slot"),
+                                                      ("ego", "slot")])
+def test_critic_and_actor_losses_equal_eqs_9_to_11_per_agent(encoding: str, time_input: str) -> None:
+    learner = make(seeds=(0, 1), obs_encoding=encoding, time_input=time_input, n_step=1 if time_input == "none" else 2)
     train(learner, 5)  # targets differ from eval nets
     batch, x = sample(learner)
+    if time_input == "slot":  # the sample holds slots 0 .. T - 1 and one- and two-step transitions
+        assert len(set(batch.slot.flatten().tolist())) > T // 2 and set(batch.steps.flatten().tolist()) == {1.0, 2.0}
     critic, actor = learner._losses(learner.actor, learner.critic, x)
     for r in range(2):
         want_c, want_a = hand_losses(learner.state_dict(), batch, learner.config.gamma, r,
-                                     learner.config.actor_reg, encoding)
+                                     learner.config.actor_reg, encoding, time_input == "slot")
         np.testing.assert_allclose(critic.view(2, N)[r].detach().numpy(), want_c, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(actor.view(2, N)[r].detach().numpy(), want_a, rtol=1e-5, atol=1e-6)
 
@@ -428,9 +443,46 @@ def test_act_shapes_noise_and_greedy_policy(encoding: str) -> None:
     assert np.all(np.abs(u) <= 1) and not np.array_equal(u, a0)
     for r in range(2):
         pol = greedy_policy(learner.state_dict(), run=r)
-        np.testing.assert_allclose(pol(obs[r]), a0[r], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(pol(obs[r], 0), a0[r], rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="obs must have shape"):
         learner.act(obs[0])
+
+
+@pytest.mark.parametrize("encoding", ["raw", "ego"])
+def test_time_input_slot_feeds_t_over_T_to_the_actor_and_greedy_policy_reads_it(encoding: str) -> None:
+    learner = make(seeds=(0, 1), obs_encoding=encoding, time_input="slot")
+    train(learner, 3)
+    obs = np.random.default_rng(0).uniform(-1, 1, (2, 5, N, S))
+    with pytest.raises(ValueError, match="needs the episode slot"):
+        learner.act(obs)
+    a = {t: learner.act(obs, slot=t) for t in (0, 7, T - 1)}
+    assert not np.array_equal(a[0], a[T - 1])  # the slot is an input
+    sd = learner.state_dict()
+    # by hand: actor n of run r on [encode(o_n), t / T]
+    enc = hand_ego if encoding == "ego" else (lambda o: o)
+    x = torch.cat([enc(torch.as_tensor(obs[1, :, 2], dtype=torch.float32)), torch.full((5, 1), 7 / T)], 1)
+    want = torch.tanh(mlp(layer_params(sd, "actor.eval", 1, 2), x)).numpy()
+    np.testing.assert_allclose(a[7][1, :, 2], want, rtol=1e-5, atol=1e-6)
+    round_trip = st_load(st_save({k: v.contiguous() for k, v in sd.items()}))  # a checkpoint file
+    for r in range(2):
+        pol = greedy_policy(round_trip, run=r)
+        for t, act in a.items():
+            np.testing.assert_allclose(pol(obs[r], t), act[r], rtol=1e-6, atol=1e-6)
+    assert StackedMaddpg.from_state_dict(round_trip).episode_slots == T
+    with pytest.raises(ValueError, match="episode_slots"):
+        StackedMaddpg(learner.config, OBS_INDEX, S)
+
+
+def test_observe_stores_each_transitions_own_slot_n_step_included() -> None:
+    learner = make(fill=0, time_input="slot", n_step=3)
+    rng = np.random.default_rng(0)
+    for t in range(T):  # one episode of one env: slots 0 .. T - 1, flushed at the time limit
+        learner.observe(rng.uniform(-1, 1, (1, 1, S)), rng.uniform(-1, 1, (1, 1, N, 2)), rng.normal(size=(1, 1, N)),
+                        rng.uniform(-1, 1, (1, 1, S)), np.zeros((1, 1)), np.full((1, 1), t == T - 1), slot=t)
+    slot, steps = learner.buffer.data["slot"][0, :T], learner.buffer.data["steps"][0, :T]
+    assert slot.tolist() == list(range(T))  # a k-step transition keeps its first state's slot
+    assert (slot + steps).tolist() == [min(t + 3, T) for t in range(T)]  # next states: t + k, at most T
+    assert learner.buffer.state_dict()["buffer.slot"][0].tolist() == list(range(T))  # resume files hold it
 
 
 def test_check_finite_names_the_first_bad_tensor() -> None:

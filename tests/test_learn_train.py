@@ -39,7 +39,7 @@ def _learns_on_smoke() -> None:
     cfg = LearnerConfig.from_preset("smoke", algo="pf-maddpg")
     env = UavMecEnv(SC, num_envs=4, seed=0)
     learner = StackedMaddpg(cfg, env.obs_index, env.state_dim, seeds=[0])
-    initial = greedy_return(lambda o, r: greedy_policy(learner)(o))
+    initial = greedy_return(lambda o, r: greedy_policy(learner)(o, 0))
     random = greedy_return(lambda o, r: POLICIES["random"](o, SC, r))
     rng, steps, metrics = np.random.default_rng(1), 0, []
     for episode in range(100):
@@ -54,7 +54,7 @@ def _learns_on_smoke() -> None:
             m = learner.maybe_update(steps)
             if m is not None:
                 metrics.append(m)
-    final = greedy_return(lambda o, r: greedy_policy(learner)(o))
+    final = greedy_return(lambda o, r: greedy_policy(learner)(o, 0))
     assert learner.check_finite() is None
     assert len(metrics) > 100 and all(np.isfinite(m["critic_loss"].value).all() for m in metrics)
     assert final > initial + 5.0, (initial, final)

@@ -406,7 +406,7 @@ def test_rollout_is_independent_of_num_envs(tmp_path):
             events = list(
                 run_policy_episodes(
                     sc,
-                    lambda o, rng=rng: POLICIES["nearest"](o, sc, rng),
+                    lambda o, t, rng=rng: POLICIES["nearest"](o, sc, rng),
                     episodes=5,
                     num_envs=E,
                     seed=3,

@@ -27,7 +27,7 @@ def _log(path: Path, policy: str = "random", episodes: int = 3, record: str = "a
     rng = np.random.default_rng(1)
     with RunWriter(path, scenario=SC, algo=policy, seed=11, config={}, command="pytest", record=record) as w:
         for _ in run_policy_episodes(
-            SC, lambda o: POLICIES[policy](o, SC, rng), episodes=episodes, num_envs=2, seed=11, writer=w
+            SC, lambda o, t: POLICIES[policy](o, SC, rng), episodes=episodes, num_envs=2, seed=11, writer=w
         ):
             pass
     return path

@@ -79,11 +79,11 @@ def test_shielded_policy_decodes_positions_from_the_observation():
     env = UavMecEnv(SC, num_envs=2, seed=3)
     obs = env.reset()
 
-    def outward(o):
+    def outward(o, t):
         return np.full(o.shape[:2] + (2,), -1.0)
 
-    direct = shield_actions(env.uav_xy, outward(obs), SC)
-    np.testing.assert_array_equal(shielded(outward, SC)(obs), direct)
+    direct = shield_actions(env.uav_xy, outward(obs, 0), SC)
+    np.testing.assert_array_equal(shielded(outward, SC)(obs, 0), direct)
     assert direct[:, 0].tolist() == [[0.0, 0.0], [0.0, 0.0]]  # UAV 0 starts in the (0, 0) corner
 
 

@@ -54,15 +54,17 @@ def test_same_seed_same_curve_different_seed_differs(tmp_path: Path, capsys):
     assert not np.array_equal(a, c)
 
 
-def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path: Path, capsys):
+@pytest.mark.parametrize("extra", [[], ["--time-input", "slot"]])
+def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path: Path, capsys, extra: list[str]):
     from safetensors import safe_open
 
     full, part = tmp_path / "full", tmp_path / "part"
-    assert _train(capsys, "--episodes", "12", "--checkpoint-every", "4", "--out", str(full))[0] == 0
-    assert _train(capsys, "--episodes", "8", "--checkpoint-every", "4", "--out", str(part))[0] == 0
+    assert _train(capsys, "--episodes", "12", "--checkpoint-every", "4", "--out", str(full), *extra)[0] == 0
+    assert _train(capsys, "--episodes", "8", "--checkpoint-every", "4", "--out", str(part), *extra)[0] == 0
     with safe_open(str(part / "resume.safetensors"), framework="pt") as f:  # past the 100-step warm-up:
         assert int(f.get_tensor("counter.updates")) > 0  # the checkpoint holds trained networks
         assert any(k.startswith("adam.") for k in f.keys())  # and Adam's moments
+        assert set(f.get_tensor("buffer.slot").unique().tolist()) == set(range(20))  # each transition's slot
     code, res = _train(capsys, "--resume", str(part), "--episodes", "12")
     assert code == 0 and res["episodes"] == 12
     assert sorted(p.name for p in part.glob("run*.mcap")) == ["run.1.mcap", "run.mcap"]

@@ -97,8 +97,8 @@ def baseline_returns(sc: Scenario, policy: str, worlds: int, seed: int = EVAL_SE
     rng = np.random.default_rng(np.random.SeedSequence([seed, _POLICY_STREAM]))
     base = POLICIES[policy]
 
-    def policy_fn(obs: np.ndarray) -> np.ndarray:
-        return base(obs, sc, rng)
+    def policy_fn(obs: np.ndarray, t: int) -> np.ndarray:
+        return base(obs, sc, rng)  # the baselines read positions only
 
     out: list[float] = []
     for event in run_policy_episodes(sc, policy_fn, episodes=worlds, num_envs=min(worlds, 16), seed=seed,

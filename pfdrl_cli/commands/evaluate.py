@@ -165,8 +165,8 @@ def evaluate_trained(
             rng = np.random.default_rng(np.random.SeedSequence([eval_seed, 0x706F6C]))
             base = POLICIES[name]
             summaries: list[dict[str, Any]] = []
-            def policy_fn(o: np.ndarray, b: Any = base, g: np.random.Generator = rng) -> np.ndarray:
-                return b(o, sc, g)
+            def policy_fn(o: np.ndarray, t: int, b: Any = base, g: np.random.Generator = rng) -> np.ndarray:
+                return b(o, sc, g)  # the baselines read positions only
 
             for event in run_policy_episodes(sc, policy_fn, episodes=episodes,
                                              num_envs=result["num_envs"], seed=eval_seed, writer=None, phase="eval"):
@@ -216,8 +216,8 @@ def evaluate_baseline(
     )  # distinct from the env seeds' stream
     base = POLICIES[policy]
 
-    def policy_fn(obs: np.ndarray) -> np.ndarray:
-        return base(obs, sc, rng)
+    def policy_fn(obs: np.ndarray, t: int) -> np.ndarray:
+        return base(obs, sc, rng)  # the baselines read positions only
 
     config = {
         "command": "evaluate",

@@ -2,7 +2,8 @@
 
 Layout (R runs, capacity C, state_dim S, N agents):
     state [R, C, S], action [R, C, N, 2], reward [R, C, N], next_state [R, C, S], terminated [R, C],
-    steps [R, C] (slots between state and next_state: 1, or up to n for n-step returns).
+    steps [R, C] (slots between state and next_state: 1, or up to n for n-step returns),
+    slot [R, C] (the episode slot t of `state`, 0-based; next_state's is slot + steps).
 Observations are never stored: o_n = s[obs_index[n]] is gathered at sample time. All runs
 advance together (each `add` writes E transitions to every run), so `ptr`/`size` are shared.
 The buffer knows no layout of the states it holds: what an encoding wants precomputed per
@@ -87,13 +88,14 @@ class Batch:
     next_state: torch.Tensor  # [R, B, S]
     terminated: torch.Tensor  # [R, B] float32 in {0, 1}
     steps: torch.Tensor  # [R, B] float32: k of the k-step return in `reward` (1 for 1-step)
+    slot: torch.Tensor  # [R, B] float32: the episode slot t of `state` (next_state's: slot + steps)
     derived: dict[str, torch.Tensor] = field(default_factory=dict)  # name -> [R, B, *shape], stored dtype
 
 
 class ReplayBuffer:
     """The rings above, and one ring [R, C, *shape] per `DerivedField` of `derived`."""
 
-    FIELDS = ("state", "action", "reward", "next_state", "terminated", "steps")  # what checkpoints hold
+    FIELDS = ("state", "action", "reward", "next_state", "terminated", "steps", "slot")  # what checkpoints hold
 
     def __init__(self, runs: int, capacity: int, state_dim: int, num_agents: int,
                  device: str | torch.device = "cpu", derived: Mapping[str, DerivedField] | None = None) -> None:
@@ -101,7 +103,7 @@ class ReplayBuffer:
         self.runs, self.capacity, self.state_dim, self.num_agents = R, C, S, N
         self.device = torch.device(device)
         self.shapes = {"state": (S,), "action": (N, 2), "reward": (N,), "next_state": (S,), "terminated": (),
-                       "steps": ()}
+                       "steps": (), "slot": ()}
         self.data = {k: torch.zeros((R, C) + shp, dtype=torch.float32, device=self.device)
                      for k, shp in self.shapes.items()}
         self.hooks = dict(derived or {})
@@ -124,17 +126,21 @@ class ReplayBuffer:
                              derived: Mapping[str, DerivedField] | None = None) -> int:
         """Memory one transition of one run takes: the float32 fields and the derived ones."""
         S, N = state_dim, num_agents
-        floats = 4 * (2 * S + 3 * N + 2)  # state, next_state, action (N, 2), reward (N), terminated, steps
+        floats = 4 * (2 * S + 3 * N + 3)  # state, next_state, action (N, 2), reward (N), terminated, steps, slot
         return floats + sum(h.nbytes for h in (derived or {}).values())
 
     def add(self, state: np.ndarray | torch.Tensor, action: np.ndarray | torch.Tensor,
             reward: np.ndarray | torch.Tensor, next_state: np.ndarray | torch.Tensor,
-            terminated: np.ndarray | torch.Tensor, steps: np.ndarray | torch.Tensor | None = None) -> None:
+            terminated: np.ndarray | torch.Tensor, steps: np.ndarray | torch.Tensor | None = None,
+            slot: np.ndarray | torch.Tensor | None = None) -> None:
         """Store E transitions per run: state [R, E, S], action [R, E, N, 2], reward [R, E, N],
-        next_state [R, E, S], terminated [R, E] (bool or float), steps [R, E] (default 1)."""
+        next_state [R, E, S], terminated [R, E] (bool or float), steps [R, E] (default 1),
+        slot [R, E] (state's episode slot; default 0)."""
         if steps is None:
             steps = np.ones(np.shape(terminated), dtype=np.float32)
-        values = dict(zip(self.FIELDS, (state, action, reward, next_state, terminated, steps), strict=True))
+        if slot is None:
+            slot = np.zeros(np.shape(terminated), dtype=np.float32)
+        values = dict(zip(self.FIELDS, (state, action, reward, next_state, terminated, steps, slot), strict=True))
         E = int(np.shape(terminated)[1]) if np.ndim(terminated) == 2 else -1
         if E < 1 or E > self.capacity:
             raise ValueError(f"terminated must have shape [R={self.runs}, E] with 1 <= E <= capacity, "
@@ -223,6 +229,8 @@ class ReplayBuffer:
                 if src is None and k == "steps":  # resume files from before n-step: all 1-step
                     v[i, :size] = 1.0
                     continue
+                if src is None and k == "slot":  # resume files from before time_input: read by no learner
+                    continue
                 if src is None:
                     raise KeyError(prefix + k)
                 v[i, :size] = src[0].to(self.device)
@@ -235,6 +243,8 @@ class ReplayBuffer:
             v.zero_()
             if k == "steps" and prefix + k not in d:  # resume files from before n-step: all 1-step
                 v[:, :size] = 1.0
+                continue
+            if k == "slot" and prefix + k not in d:  # from before time_input: read by no learner
                 continue
             v[:, :size] = d[prefix + k].to(self.device)
         self.ptr, self.size = int(d[prefix + "ptr"]), size

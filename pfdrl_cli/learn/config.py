@@ -31,6 +31,7 @@ SHIELDS = ("map", "off")  # mirrors pfdrl_cli.sim.shield.SHIELDS (no sim import 
 INITS = ("shared", "independent")
 ENCODINGS = ("raw", "ego")  # mirrors pfdrl_cli.learn.encoding.ENCODINGS (no torch import here)
 SHAPINGS = ("none", "hover")
+TIME_INPUTS = ("none", "slot")
 # what torch.device accepts for a CUDA GPU (no "cuda:x", "cuda:01"); also the CLI's --device check
 CUDA_DEVICE = re.compile(r"cuda(:(0|[1-9][0-9]*))?")
 
@@ -103,6 +104,9 @@ class LearnerConfig:
     shaping_discount: float = knob(0.0, "Discount g the shaping potential counts hovering at, in [0, 1): the "
                                    "potential's gamma becomes g (hover(s) / (1 - g) forever); 0 = gamma. Any "
                                    "potential keeps the optimal policy; the TD targets keep gamma.", absent=0.0)
+    time_input: str = knob("none", "Time input of actors and critics: none (o_n and s as the paper) | slot (also "
+                            "t / T, the slot's place in the episode: where demand moves on a schedule, positions "
+                            "alone do not say which way it heads).", absent="none")
     shield: str = knob("map", "Action shield: map (keep moves inside the area, out of safe zones, psi apart) | "
                        "off (the raw actor).", absent="off")
     device: str = knob("cpu", "Torch device: cpu | cuda[:K] (cpu by default, with --resume too: a run does not "
@@ -138,6 +142,7 @@ class LearnerConfig:
         _choice("obs_encoding", self.obs_encoding, ENCODINGS)
         _choice("agent_init", self.agent_init, INITS)
         _choice("shaping", self.shaping, SHAPINGS)
+        _choice("time_input", self.time_input, TIME_INPUTS)
         for name in ("lr_actor", "lr_critic", "tau", "batch_size", "buffer_size", "update_every",
                      "updates_per_step", "aggregate_every", "noise_decay_episodes", "n_step"):
             if getattr(self, name) <= 0:

@@ -52,7 +52,7 @@ class StackedMaddpg:
     """R independent runs of one algorithm, each with N agents, trained as one learner."""
 
     def __init__(self, config: LearnerConfig, obs_index: np.ndarray, state_dim: int,
-                 seeds: Sequence[int] = (0,)) -> None:
+                 seeds: Sequence[int] = (0,), episode_slots: int = 0) -> None:
         self.config = cfg = config
         obs_index = np.asarray(obs_index)
         if obs_index.ndim != 2 or obs_index.min() < 0 or obs_index.max() >= state_dim:
@@ -62,6 +62,13 @@ class StackedMaddpg:
             raise ValueError("at least one run seed is needed")
         self.R, (self.N, self.obs_dim) = len(self.seeds), obs_index.shape
         self.G, self.state_dim = self.R * self.N, int(state_dim)
+        # time_input slot: actors and critics also see t / T (one input after o_n's and s's); T is the
+        # episode length the slot is measured against
+        self.time = cfg.time_input == "slot"
+        self.episode_slots = int(episode_slots)
+        if self.time and self.episode_slots < 1:
+            raise ValueError("time_input 'slot' needs episode_slots >= 1 (the episode length T)")
+        extra = 1 if self.time else 0
         self.device = dev = torch.device(cfg.device)
         self.obs_index = torch.as_tensor(obs_index, dtype=torch.int64, device=dev)
         # ego: critic n sees the global state through UAV n's encoded view (o_n holds all of s)
@@ -79,8 +86,9 @@ class StackedMaddpg:
         # agent and a parameter average (eqs 14-15) mixes like with like.
         self.uav_order = torch.as_tensor([[n] + [j for j in range(self.N) if j != n] for n in range(self.N)],
                                          dtype=torch.int64, device=dev)  # [N, N]
-        self.actor_layout = nets.Layout((self.obs_dim, *cfg.hidden, 2), self.G)
-        self.critic_layout = nets.Layout((self.state_dim + 2 * self.N, *cfg.hidden, 1), self.G)
+        self.critic_in = self.state_dim + extra  # the critic's state inputs (s, or its ego view, then t / T)
+        self.actor_layout = nets.Layout((self.obs_dim + extra, *cfg.hidden, 2), self.G)
+        self.critic_layout = nets.Layout((self.critic_in + 2 * self.N, *cfg.hidden, 1), self.G)
         # Each run draws its actors then its critics from a generator seeded by its seed only,
         # so run r's init is the same alone or stacked.
         gens = [torch.Generator().manual_seed(seed) for seed in self.seeds]
@@ -88,7 +96,7 @@ class StackedMaddpg:
         actor = nets.init_flat(self.actor_layout, self.R, gens, shared).to(dev)
         critic = nets.init_flat(self.critic_layout, self.R, gens, shared).to(dev)
         self.actor = nets.Stack(self.actor_layout, actor)  # actor evaluation nets theta_n
-        self.critic = nets.Stack(self.critic_layout, critic, split_first=self.state_dim)  # critic eval nets mu_n
+        self.critic = nets.Stack(self.critic_layout, critic, split_first=self.critic_in)  # critic eval nets mu_n
         self.actor_target = actor.clone()  # theta'_n
         self.critic_target = critic.clone()  # mu'_n
         # fused Adam: measured fastest on 2 CPU threads (116 us vs 316 us foreach, 327 us for-loop)
@@ -108,8 +116,9 @@ class StackedMaddpg:
     # ---------------------------------------------------------------- acting and storing
     def act(self, obs: np.ndarray, noise_std: float = 0.0,
             generator: np.random.Generator | Sequence[np.random.Generator] | None = None,
-            *, uniform: bool = False) -> np.ndarray:
-        """Actions [R, E, N, 2] float32 in [-1, 1] for obs [R, E, N, obs_dim].
+            *, uniform: bool = False, slot: int | None = None) -> np.ndarray:
+        """Actions [R, E, N, 2] float32 in [-1, 1] for obs [R, E, N, obs_dim] at episode slot `slot`
+        (0-based, the same for all E envs; needed with time_input slot).
 
         pi_n(o_n) plus N(0, noise_std^2) noise drawn from `generator` (one Generator for all
         runs, or a sequence of R, one per run), clipped to [-1, 1]; deterministic when
@@ -123,6 +132,8 @@ class StackedMaddpg:
         if obs.ndim != 4 or obs.shape[0] != R or obs.shape[2:] != (N, self.obs_dim):
             raise ValueError(f"obs must have shape [R={R}, E, N={N}, obs_dim={self.obs_dim}], got {list(obs.shape)}")
         E = obs.shape[1]
+        if self.time and slot is None:
+            raise ValueError("time_input 'slot' needs the episode slot of obs (act(..., slot=t))")
         if uniform or noise_std > 0:
             if generator is None:
                 raise ValueError("a generator is needed for exploration noise or uniform actions")
@@ -144,6 +155,8 @@ class StackedMaddpg:
         o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         with torch.no_grad():
             x = encode(o.transpose(1, 2).reshape(self.G, E, self.obs_dim), N, self.config.obs_encoding)
+            if self.time:
+                x = with_time(x, torch.full((self.G, E), float(slot or 0), device=self.device), self.episode_slots)
             a = torch.tanh(nets.forward(nets.views(self.actor.flat, self.actor_layout), x))
             act = a.view(R, N, E, 2).transpose(1, 2).cpu().numpy()
         if noise_std > 0:
@@ -162,8 +175,11 @@ class StackedMaddpg:
 
     def observe(self, state: np.ndarray, action: np.ndarray, reward: np.ndarray,
                 next_state: np.ndarray, terminated: np.ndarray, truncated: np.ndarray | None = None,
-                hover: np.ndarray | None = None, next_hover: np.ndarray | None = None) -> None:
+                hover: np.ndarray | None = None, next_hover: np.ndarray | None = None,
+                slot: int = 0) -> None:
         """Store E transitions per run (shapes in the module doc); `terminated` is 0 on time limits.
+        `slot` is the episode slot t of `state` (0-based; next_state's is t + 1), which the
+        buffer keeps for time_input slot.
 
         shaping = "hover" (potential-based, Ng, Harada & Russell 1999) stores r + gamma Phi(s') -
         Phi(s) with Phi(s) = hover_reward(s) / (1 - gamma) (0 after a termination): `hover` and
@@ -192,13 +208,14 @@ class StackedMaddpg:
             alive = 1.0 - np.asarray(terminated, dtype=np.float64)[..., None]
             phi, next_phi = np.asarray(hover) * scale, np.asarray(next_hover) * scale
             reward = np.asarray(reward, dtype=np.float64) + gamma * (alive * next_phi) - phi
+        slots = np.full(np.shape(terminated), slot, dtype=np.float32)  # [R, E]
         if self.config.n_step == 1:
-            self.buffer.add(state, action, reward, next_state, terminated)
+            self.buffer.add(state, action, reward, next_state, terminated, slot=slots)
             return
         ends = np.asarray(truncated if truncated is not None else False)
         if ends.any() and not ends.all():
             raise ValueError("n-step returns need the envs of a batch to end their episodes together")
-        self._window.append(tuple(np.array(v, dtype=np.float32) for v in (state, action, reward, terminated)))
+        self._window.append(tuple(np.array(v, dtype=np.float32) for v in (state, action, reward, terminated, slots)))
         next_state = np.asarray(next_state, dtype=np.float32)
         if len(self._window) == self.config.n_step:
             self._store_oldest(next_state)
@@ -211,11 +228,11 @@ class StackedMaddpg:
         state0, action0 = self._window[0][:2]
         ret = np.zeros_like(self._window[0][2])  # [R, E, N]
         alive = np.ones_like(self._window[0][3])  # [R, E]: no termination yet
-        for i, (_, _, reward, terminated) in enumerate(self._window):
+        for i, (_, _, reward, terminated, _) in enumerate(self._window):
             ret += (gamma ** i) * alive[..., None] * reward
             alive = alive * (1.0 - terminated)
         steps = np.full(alive.shape, len(self._window), dtype=np.float32)
-        self.buffer.add(state0, action0, ret, next_state, 1.0 - alive, steps)
+        self.buffer.add(state0, action0, ret, next_state, 1.0 - alive, steps, self._window[0][4])
         self._window.pop(0)
 
     def rho(self) -> Tensor:
@@ -251,8 +268,9 @@ class StackedMaddpg:
         """[R, B, N, ...] -> [R * N, B, ...]."""
         return t.transpose(1, 2).reshape(t.shape[0] * self.N, t.shape[1], *t.shape[3:])
 
-    def _obs(self, state: Tensor, order: Tensor | None = None) -> Tensor:
-        """Actor input encode(o_n), o_n = s[obs_index[n]]: [R, B, S] -> [R * N, B, obs_dim].
+    def _obs(self, state: Tensor, order: Tensor | None = None, slot: Tensor | None = None) -> Tensor:
+        """Actor input encode(o_n), o_n = s[obs_index[n]]: [R, B, S] -> [R * N, B, obs_dim], with
+        time_input slot then t / T from `slot` [R, B] (-> [R * N, B, obs_dim + 1]).
 
         Gathering rows of s^T [R, S, B] copies whole rows; gathering columns of s is ~4x slower.
         With `raw` the result is a transposed view (fine for bmm). `order` [R, B, N, M] is the
@@ -261,17 +279,32 @@ class StackedMaddpg:
         """
         if order is not None:  # agents first, as the stacked rows r * N + n read them
             per_agent = order.transpose(1, 2).to(torch.int64, memory_format=torch.contiguous_format)
-            return ego_from_state(state, per_agent, self.uav_order)
-        R, B = state.shape[:2]
-        rows = state.transpose(1, 2).contiguous().index_select(1, self.obs_index.reshape(-1))
-        return encode(rows.view(R * self.N, self.obs_dim, B).transpose(1, 2), self.N, self.config.obs_encoding)
+            x = ego_from_state(state, per_agent, self.uav_order)
+        else:
+            R, B = state.shape[:2]
+            rows = state.transpose(1, 2).contiguous().index_select(1, self.obs_index.reshape(-1))
+            x = encode(rows.view(R * self.N, self.obs_dim, B).transpose(1, 2), self.N, self.config.obs_encoding)
+        return self._timed(x, slot)
+
+    def _critic_state(self, state: Tensor, slot: Tensor | None) -> Tensor:
+        """The critics' state input for `raw` [R, B, S] -> [R * N, B, S (+ 1: t / T with time_input slot)]
+        (ego's is the encoded o_n, `_obs`)."""
+        return self._timed(self._expand(state), slot)
+
+    def _timed(self, x: Tensor, slot: Tensor | None) -> Tensor:
+        """x [R * N, B, D] -> [R * N, B, D + 1] with t / T from slot [R, B] (time_input slot; else x)."""
+        if not self.time:
+            return x
+        if slot is None:
+            raise ValueError("time_input 'slot' needs the episode slot of each state")
+        return with_time(x, self._expand(slot), self.episode_slots)
 
     def _split(self, critic: nets.Layers | nets.Stack) -> tuple[nets.Layers, Tensor, Tensor]:
         """(layers, w_0[:S], w_0[S:]) of critic parameters given as layers or a Stack."""
         if isinstance(critic, nets.Stack) and critic.split is not None:
             return critic.layers, critic.split[0], critic.split[1]
         layers = critic.layers if isinstance(critic, nets.Stack) else critic
-        return layers, layers[0][0][:, : self.state_dim], layers[0][0][:, self.state_dim :]
+        return layers, layers[0][0][:, : self.critic_in], layers[0][0][:, self.critic_in :]
 
     def _critic_pre(self, critic: nets.Layers | nets.Stack, state_g: Tensor, joint_action: Tensor) -> Tensor:
         """First-layer pre-activation of Q_n(s, a_1..a_N): b_0 + s @ w_0[:S] + a @ w_0[S:].
@@ -286,26 +319,30 @@ class StackedMaddpg:
         return nets.forward(critic[1:], torch.relu(pre), bias="after").squeeze(-1)
 
     @torch.no_grad()
-    def critic_values(self, state: np.ndarray | Tensor, action: np.ndarray | Tensor) -> np.ndarray:
+    def critic_values(self, state: np.ndarray | Tensor, action: np.ndarray | Tensor,
+                      slot: np.ndarray | Tensor | None = None) -> np.ndarray:
         """Q_n(s, a_1..a_N) of every agent's critic [R, B, N] for states [R, B, S] and joint
-        actions [R, B, N, 2] (the critics learn Q - Phi(s) under shaping hover)."""
+        actions [R, B, N, 2] (the critics learn Q - Phi(s) under shaping hover); `slot` [R, B]:
+        the states' episode slots (time_input slot)."""
         s = torch.as_tensor(state, dtype=torch.float32, device=self.device)
         a = torch.as_tensor(action, dtype=torch.float32, device=self.device)
+        t = None if slot is None else torch.as_tensor(slot, dtype=torch.float32, device=self.device)
         R, B = s.shape[:2]
-        state_g = self._obs(s) if self.ego else self._expand(s)
+        state_g = self._obs(s, slot=t) if self.ego else self._critic_state(s, t)
         q = self._critic_tail(self.critic.layers, self._critic_pre(self.critic, state_g, self._joint(a)))
         return q.view(R, self.N, B).transpose(1, 2).cpu().numpy()
 
     def _prepare(self, batch: Batch) -> dict[str, Tensor]:
         """Per-agent views of a sampled batch of all R runs and the eq 9 targets y [R * N, B]."""
         (R, B), N, cfg = batch.state.shape[:2], self.N, self.config
+        next_slot = batch.slot + batch.steps
         with torch.no_grad():
-            obs_next = self._obs(batch.next_state, batch.derived.get("next_order"))
+            obs_next = self._obs(batch.next_state, batch.derived.get("next_order"), next_slot)
             a_next = torch.tanh(nets.forward(nets.views(self.actor_target, self.actor_layout),
                                              obs_next, bias="after"))  # a'_j = pi'_j(o'_j)
             joint_next = self._joint(a_next.view(R, N, B, 2).transpose(1, 2))
             critic_t = nets.views(self.critic_target, self.critic_layout)
-            state_next = obs_next if self.ego else self._expand(batch.next_state)
+            state_next = obs_next if self.ego else self._critic_state(batch.next_state, next_slot)
             q_next = self._critic_tail(critic_t, self._critic_pre(critic_t, state_next, joint_next))
             reward = batch.reward.transpose(1, 2).reshape(R * N, B)
             not_done = 1.0 - self._expand(batch.terminated)
@@ -313,8 +350,8 @@ class StackedMaddpg:
                 y = reward + cfg.gamma * not_done * q_next  # eq 9 (bootstraps through time limits)
             else:  # k-step target: the stored reward is already sum_{i<k} gamma^i r_{t+i}
                 y = reward + torch.pow(cfg.gamma, self._expand(batch.steps)) * not_done * q_next
-        obs = self._obs(batch.state, batch.derived.get("order"))
-        return {"obs": obs, "state": obs if self.ego else self._expand(batch.state),
+        obs = self._obs(batch.state, batch.derived.get("order"), batch.slot)
+        return {"obs": obs, "state": obs if self.ego else self._critic_state(batch.state, batch.slot),
                 "joint_action": self._joint(batch.action),
                 "own_action": self._per_agent(batch.action), "y": y}
 
@@ -397,7 +434,7 @@ class StackedMaddpg:
         """Round.gradients for the round's last batch `x`: every agent's loss gradients at other parameters."""
         def at(actor: Tensor, critic: Tensor) -> tuple[Tensor, Tensor]:
             a = nets.Stack(self.actor_layout, actor.clone())
-            c = nets.Stack(self.critic_layout, critic.clone(), split_first=self.state_dim)
+            c = nets.Stack(self.critic_layout, critic.clone(), split_first=self.critic_in)
             self._gradients(a, c, x)
             return a.grad, c.grad
         return at
@@ -511,7 +548,7 @@ class StackedMaddpg:
         for k, v in self.counters.items():
             out[f"counter.{k}"] = torch.tensor(v, dtype=torch.int64)
         meta = json.dumps({"config": self.config.to_dict(), "state_dim": self.state_dim,
-                           "format": CHECKPOINT_FORMAT}).encode()
+                           "episode_slots": self.episode_slots, "format": CHECKPOINT_FORMAT}).encode()
         out["meta.config"] = torch.frombuffer(bytearray(meta), dtype=torch.uint8).clone()
         out["meta.obs_index"] = self.obs_index.cpu().clone()
         out["meta.seeds"] = torch.tensor(self.seeds, dtype=torch.int64)
@@ -558,7 +595,8 @@ class StackedMaddpg:
                 device = "cpu"
             if device is not None:
                 cfg = LearnerConfig.from_dict({**cfg.to_dict(), "device": device})
-            learner = cls(cfg, sd["meta.obs_index"].cpu().numpy(), meta["state_dim"], sd["meta.seeds"].tolist())
+            learner = cls(cfg, sd["meta.obs_index"].cpu().numpy(), meta["state_dim"], sd["meta.seeds"].tolist(),
+                          int(meta.get("episode_slots", 0)))  # absent: from before time_input
         except (KeyError, ValueError) as e:
             raise DataError(f"not a pfdrl learner checkpoint: {e}") from e
         learner.load_state_dict(sd)
@@ -577,6 +615,11 @@ class StackedMaddpg:
         return None
 
 
+def with_time(x: Tensor, slot: Tensor, episode_slots: int) -> Tensor:
+    """x [G, B, D] -> [G, B, D + 1]: the time input t / T appended, from slot [G, B] (0-based)."""
+    return torch.cat([x, (slot / episode_slots).unsqueeze(-1).to(x.dtype)], dim=-1)
+
+
 def _available(device: str) -> bool:
     """Whether this machine has `device` (cpu, cuda[:K], mps)."""
     d = torch.device(device)
@@ -588,8 +631,9 @@ def _available(device: str) -> bool:
 
 
 def greedy_policy(source: StackedMaddpg | Mapping[str, Tensor], run: int = 0
-                  ) -> Callable[[np.ndarray], np.ndarray]:
-    """A deterministic numpy policy obs [E, N, obs_dim] -> action [E, N, 2] float32 for one run.
+                  ) -> Callable[[np.ndarray, int], np.ndarray]:
+    """A deterministic numpy policy (obs [E, N, obs_dim], slot t) -> action [E, N, 2] float32 for one run
+    (the slot, 0-based, is read by actors trained with time_input slot; the rollout's PolicyFn).
 
     `source` is a learner or a state dict (e.g. loaded from a safetensors checkpoint); the
     actor weights are copied, so later training does not change the returned policy.
@@ -601,15 +645,20 @@ def greedy_policy(source: StackedMaddpg | Mapping[str, Tensor], run: int = 0
                    sd[f"actor.eval.b{i}"][run].float().cpu().clone()[:, None, :]) for i in range(n_layers)]
     except (KeyError, IndexError, ValueError) as e:
         raise DataError(f"no actor for run {run} in this checkpoint: {e}") from e
-    N, obs_dim = layers[0][0].shape[:2]
-    encoding = checkpoint_config(sd).obs_encoding
+    cfg, T = checkpoint_config(sd), int(_meta(sd).get("episode_slots", 0))
+    timed = cfg.time_input == "slot"
+    N, obs_dim = layers[0][0].shape[0], layers[0][0].shape[1] - (1 if timed else 0)
+    if timed and T < 1:
+        raise DataError("the checkpoint's actors take the slot (time_input slot) but it records no episode_slots")
 
-    def policy(obs: np.ndarray) -> np.ndarray:
+    def policy(obs: np.ndarray, t: int) -> np.ndarray:
         obs = np.asarray(obs)
         if obs.ndim != 3 or obs.shape[1:] != (N, obs_dim):
             raise ValueError(f"obs must have shape [E, N={N}, obs_dim={obs_dim}], got {list(obs.shape)}")
         with torch.no_grad():
-            x = encode(torch.as_tensor(obs, dtype=torch.float32).transpose(0, 1), N, encoding)  # [N, E, obs_dim]
+            x = encode(torch.as_tensor(obs, dtype=torch.float32).transpose(0, 1), N, cfg.obs_encoding)  # [N, E, D]
+            if timed:
+                x = with_time(x, torch.full(x.shape[:2], float(t)), T)
             a = torch.tanh(nets.forward(layers, x)).transpose(0, 1)
         return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32)
 

@@ -77,13 +77,14 @@ class Learner(Protocol):
 
     def act(self, obs: np.ndarray, noise_std: float = 0.0,
             generator: np.random.Generator | Sequence[np.random.Generator] | None = None,
-            *, uniform: bool = False) -> np.ndarray:
-        """Actions [R, E, N, 2] float32 in [-1, 1] for obs [R, E, N, obs_dim]."""
+            *, uniform: bool = False, slot: int | None = None) -> np.ndarray:
+        """Actions [R, E, N, 2] float32 in [-1, 1] for obs [R, E, N, obs_dim] at episode slot `slot`."""
 
     def observe(self, state: np.ndarray, action: np.ndarray, reward: np.ndarray, next_state: np.ndarray,
                 terminated: np.ndarray, truncated: np.ndarray | None = None, hover: np.ndarray | None = None,
-                next_hover: np.ndarray | None = None) -> None:
-        """Store E transitions per run: [R, E, S], [R, E, N, 2], [R, E, N], [R, E, S], [R, E], [R, E]."""
+                next_hover: np.ndarray | None = None, slot: int = 0) -> None:
+        """Store E transitions per run: [R, E, S], [R, E, N, 2], [R, E, N], [R, E, S], [R, E], [R, E];
+        `slot`: the episode slot of `state`."""
 
     def maybe_update(self, env_steps: int) -> Metrics | None:
         """An update round if the cadence calls for one at `env_steps`; its metrics, else None."""

@@ -145,14 +145,14 @@ def _slide_along_zones(uav_xy: np.ndarray, a: np.ndarray, sc: Scenario, step_m: 
 
 
 def shielded(policy, sc: Scenario):
-    """Wrap `policy(obs [E, N, obs_dim]) -> action` so its actions pass `shield_actions`.
+    """Wrap `policy(obs [E, N, obs_dim], t) -> action` so its actions pass `shield_actions`.
 
     The UAV positions come from the observation's first two entries (o_n starts with P_n,
     section III-A-1), decoded to metres; the decoding error (~1e-13 m) is far below the margins.
     """
 
-    def run(obs: np.ndarray) -> np.ndarray:
+    def run(obs: np.ndarray, t: int) -> np.ndarray:
         own_xy = (np.asarray(obs[:, :, :2], dtype=np.float64) + 1.0) * (sc.area_m / 2.0)
-        return shield_actions(own_xy, policy(obs), sc)
+        return shield_actions(own_xy, policy(obs, t), sc)
 
     return run
