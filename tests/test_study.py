@@ -258,6 +258,10 @@ def test_a_larger_episodes_trains_finished_cells_on_as_a_fresh_run_of_that_budge
     ("room-probes/g98-moving-45", "moving-45", -0.035, (-0.046, -0.019)),
     ("room-probes/g98-wide-45", "wide-45", 0.003, (0.001, 0.006)),
     ("room-probes/g90-moving-45", "moving-45", -0.041, (-0.046, -0.038)),
+    ("room-probes/t95-moving-45", "moving-45", 0.036, (0.033, 0.039)),
+    ("room-probes/t95e600-moving-45", "moving-45", 0.044, (0.039, 0.048)),
+    ("room-probes/t98-moving-45", "moving-45", 0.005, (-0.003, 0.014)),
+    ("room-probes/t95-coverage-45", "coverage-45", -0.017, (-0.031, -0.002)),
     ("study-wide", "wide-45", 0.016, (0.016, 0.017)),
     ("study-coverage", "coverage-45", -0.009, (-0.021, 0.002)),
 ])
