@@ -22,8 +22,9 @@ CFG = LearnerConfig.from_preset("smoke")
 
 
 def _spec(dirs: list[Path], seeds: list[int], *, episodes: int = 8, eval_every: int | None = 3, worlds: int = 3,
-          resume: bool = False, checkpoint_every: int = 4, record: str = "all") -> TrainSpec:
-    return TrainSpec(scenario=SC, learner=CFG, episodes=episodes, seeds=tuple(seeds), run_dirs=tuple(dirs),
+          resume: bool = False, checkpoint_every: int = 4, record: str = "all",
+          learner: LearnerConfig = CFG) -> TrainSpec:
+    return TrainSpec(scenario=SC, learner=learner, episodes=episodes, seeds=tuple(seeds), run_dirs=tuple(dirs),
                      checkpoint_every=checkpoint_every, eval_every=eval_every, eval_worlds=worlds, resume=resume,
                      record=record)
 
@@ -95,9 +96,10 @@ def test_evaluation_leaves_training_exactly_as_without_it(tmp_path: Path):
     assert any(k.startswith("critic.") for k in log.load_checkpoint("ep4")[0])
 
 
-def test_an_evaluation_is_what_evaluate_gives_for_its_checkpoint(tmp_path: Path, capsys):
-    run = tmp_path / "run"
-    _run(_spec([run], [2], eval_every=3, worlds=3))
+@pytest.mark.parametrize("time_input", ["none", "slot"])
+def test_an_evaluation_is_what_evaluate_gives_for_its_checkpoint(tmp_path: Path, capsys, time_input: str):
+    run = tmp_path / "run"  # slot: the actors read t, which evaluate's rollout gives them as training's did
+    _run(_spec([run], [2], eval_every=3, worlds=3, learner=LearnerConfig.from_preset("smoke", time_input=time_input)))
     log = open_log(run)
     evs = log.evaluations()
     assert [(e["trained_episodes"], e["world"]) for e in evs] == [(k, w) for k in (0, 3, 6, 8) for w in range(3)]

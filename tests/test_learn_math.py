@@ -473,6 +473,22 @@ def test_time_input_slot_feeds_t_over_T_to_the_actor_and_greedy_policy_reads_it(
         StackedMaddpg(learner.config, OBS_INDEX, S)
 
 
+def test_a_time_aware_learner_learns_an_action_that_depends_only_on_the_slot() -> None:
+    # A one-slot problem (gamma 0, so Q = r): every agent is paid -(a_x - x*(t))^2 with x* = +0.8 in
+    # the episode's first half and -0.8 in its second; the states carry no hint of t.
+    learner = make(fill=0, time_input="slot", gamma=0.0, lr_actor=1e-3, actor_reg=0.0, batch_size=128)
+    rng, B = np.random.default_rng(0), 4000
+    t = rng.integers(0, T, (1, B))
+    a = rng.uniform(-1, 1, (1, B, N, 2))
+    want = np.where(t < T // 2, 0.8, -0.8)[..., None]  # [1, B, 1]
+    learner.buffer.add(rng.uniform(-1, 1, (1, B, S)), a, -((a[..., 0] - want) ** 2), rng.uniform(-1, 1, (1, B, S)),
+                       np.ones((1, B)), None, t)
+    train(learner, 1000)
+    obs = rng.uniform(-1, 1, (1, 64, N, S))
+    early, late = learner.act(obs, slot=1)[..., 0], learner.act(obs, slot=T - 2)[..., 0]
+    assert early.mean() > 0.4 and late.mean() < -0.4, (early.mean(), late.mean())  # untrained -0.33, -0.29; 0.63, -0.69
+
+
 def test_observe_stores_each_transitions_own_slot_n_step_included() -> None:
     learner = make(fill=0, time_input="slot", n_step=3)
     rng = np.random.default_rng(0)
