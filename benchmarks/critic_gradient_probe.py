@@ -42,8 +42,10 @@ def probe(run_dir: Path, envs: int) -> dict[str, float]:
     s = torch.as_tensor(np.concatenate(states), dtype=torch.float32)[None]  # [1, B, S]
     a_near = torch.as_tensor(np.concatenate(targets), dtype=torch.float32)  # [B, N, 2]
     B = s.shape[1]
-    o = learner._obs(s)  # [N, B, obs]
-    state_g = o if learner.ego else learner._expand(s)
+    slot = torch.as_tensor([t for t in range(sc.episode_slots) if t % 10 == 5], dtype=torch.float32)
+    slot = slot.repeat_interleave(envs)[None]  # [1, B]: each state's slot (read with time_input slot)
+    o = learner._obs(s, slot=slot)  # [N, B, obs]
+    state_g = o if learner.ego else learner._critic_state(s, slot)
     with torch.no_grad():
         pi = torch.tanh(nets.forward(learner.actor.layers, o))  # [N, B, 2]
 

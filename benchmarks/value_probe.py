@@ -40,10 +40,10 @@ def probe(run_dir: Path, envs: int, horizon: int) -> dict[str, float]:
     env = UavMecEnv(sc, num_envs=envs, seed=0)
     obs = env.reset(env_seeds=np.arange(2_000_000, 2_000_000 + envs))
     states, actions, rewards, phi = [], [], [], []
-    for _ in range(sc.episode_slots):
+    for t in range(sc.episode_slots):
         states.append(env.state())
         phi.append(env.hover_reward() * cfg.shaping_scale() if cfg.shaping == "hover" else np.zeros((envs, N)))
-        a = learner.act(obs[None])[0]
+        a = learner.act(obs[None], slot=t)[0]
         actions.append(a)
         executed = shield_actions(env.uav_xy, a, sc) if cfg.shield == "map" else a
         obs, r, _, _ = env.step(executed)
@@ -57,7 +57,8 @@ def probe(run_dir: Path, envs: int, horizon: int) -> dict[str, float]:
     s = torch.as_tensor(np.array(states[:horizon]), dtype=torch.float32).reshape(1, -1, learner.state_dim)
     a = torch.as_tensor(np.array(actions[:horizon]), dtype=torch.float32).reshape(1, -1, N, 2)
     with torch.no_grad():
-        q = learner.critic_values(s, a)[0].reshape(horizon, envs, N) + np.array(phi[:horizon])  # [t, E, N]
+        slot = np.repeat(np.arange(horizon), envs)[None]  # [1, horizon * E]: each state's slot
+        q = learner.critic_values(s, a, slot)[0].reshape(horizon, envs, N) + np.array(phi[:horizon])  # [t, E, N]
         idx = learner.buffer.sample_indices(learner.keys, 987_654, 2048)
         x = learner._prepare(learner.buffer.sample(idx))
         q_buf = learner._critic_tail(learner.critic.layers,

@@ -133,8 +133,8 @@ def _mlp_params(sizes: Sequence[int]) -> int:
 def learner_bytes(scenario: Any, learner: Any, runs: int) -> list[Need]:
     """The learner of `runs` runs: replay buffer, stacked networks, one gradient step's activations.
 
-    Replay: float32 state, next state, action, reward, terminated and steps per transition, plus
-    the ego encoding's two user orders (N x M each, 1 to 4 bytes). Networks: actor and critic,
+    Replay: float32 state, next state, action, reward, terminated, steps and slot per transition,
+    plus the ego encoding's two user orders (N x M each, 1 to 4 bytes). Networks: actor and critic,
     each with target copy, gradient, two Adam moments and a checkpoint's copy (x6). A gradient
     step keeps about 12 activations of batch x width per layer and network (forward and
     backward of actors, critics and targets).
@@ -144,12 +144,13 @@ def learner_bytes(scenario: Any, learner: Any, runs: int) -> list[Need]:
     hidden = tuple(int(h) for h in learner.hidden)
     G = runs * N  # stacked networks
     order_item = 1 if M <= 256 else 2 if M <= 2**15 else 4
-    per_transition = 4 * (2 * S + 3 * N + 2) + (2 * N * M * order_item if learner.obs_encoding == "ego" else 0)
+    per_transition = 4 * (2 * S + 3 * N + 3) + (2 * N * M * order_item if learner.obs_encoding == "ego" else 0)
     replay = Need(f"replay buffer {runs} run(s) x buffer_size {learner.buffer_size} x {per_transition} B",
                   runs * int(learner.buffer_size) * per_transition)
-    params = _mlp_params((S, *hidden, 2)) + _mlp_params((S + 2 * N, *hidden, 1))
+    extra = 1 if getattr(learner, "time_input", "none") == "slot" else 0  # t / T: one input more
+    params = _mlp_params((S + extra, *hidden, 2)) + _mlp_params((S + extra + 2 * N, *hidden, 1))
     nets = Need(f"networks hidden={','.join(map(str, hidden))} x {G} agents", 6 * 4 * G * params)
-    widths = (S + 2 * N, *hidden, 2)
+    widths = (S + extra + 2 * N, *hidden, 2)
     acts = Need(f"gradient step batch_size {learner.batch_size} x hidden x {G} agents",
                 12 * 4 * G * int(learner.batch_size) * sum(widths))
     return [replay, nets, acts]

@@ -779,6 +779,14 @@ def _check_resume_config(learner: Learner, sd: dict[str, Any], path: Path) -> No
         raise UsageError(f"{path}: trained with the ego encoding before its critics' joint action became "
                          "own-first (written by pfdrl 0.1.0 before commit 02b2bc5); this version cannot resume it")
     current = learner.config.to_dict()
+    if learner.config.time_input == "slot":  # its networks read t / T: T must be the one they trained with
+        try:
+            T = json.loads(bytes(sd["meta.config"].numpy().tobytes()).decode()).get("episode_slots")
+        except (KeyError, TypeError, ValueError, RuntimeError, RecursionError, AttributeError):
+            T = None
+        if T != learner.episode_slots:
+            raise DataError(f"{path}: its time-aware learner measured the slot against episodes of {T!r} slots, "
+                            f"this scenario's have {learner.episode_slots}")
     from pfdrl_cli.learn.algos import ALGORITHMS
 
     # options of other algorithms do nothing here (a maddpg run stored before target_mix existed

@@ -501,6 +501,38 @@ def test_observe_stores_each_transitions_own_slot_n_step_included() -> None:
     assert learner.buffer.state_dict()["buffer.slot"][0].tolist() == list(range(T))  # resume files hold it
 
 
+def test_a_time_aware_learner_refuses_what_would_lose_its_slots(tmp_path) -> None:
+    import json
+
+    from pfdrl_cli import training
+
+    learner = make(time_input="slot")
+    one = [np.zeros((1, 1) + shape) for shape in ((S,), (N, 2), (N,), (S,), ())]
+    with pytest.raises(ValueError, match="needs the episode slot of state"):
+        learner.observe(*one)
+    sd = learner.state_dict(include_buffer=True)
+    for legacy_ok in (False, True):  # a file without buffer.slot: a time-aware learner cannot use it
+        other = make(fill=0, time_input="none" if legacy_ok else "slot")
+        old = {k: v for k, v in sd.items() if k != "buffer.slot"}
+        if legacy_ok:
+            other.buffer.load_state_dict(old)
+            assert not other.buffer.data["slot"].any()
+        else:
+            with pytest.raises(KeyError, match="buffer.slot"):
+                other.buffer.load_state_dict(old)
+    # resumed by a learner of another episode length (a changed scenario): refused in one line
+    other_T = StackedMaddpg(learner.config, OBS_INDEX, S, episode_slots=T + 1)
+    with pytest.raises(DataError, match=f"episodes of {T} slots, this scenario's have {T + 1}"):
+        training._check_resume_config(other_T, sd, tmp_path / "resume.safetensors")
+    training._check_resume_config(StackedMaddpg(learner.config, OBS_INDEX, S, episode_slots=T), sd, tmp_path)
+    for bad in ("1e400", "20.5", "true", "-1", "null"):  # a checkpoint's episode_slots is data
+        meta = json.loads(sd["meta.config"].numpy().tobytes().decode())
+        text = json.dumps(meta).replace(f'"episode_slots": {T}', f'"episode_slots": {bad}')
+        hostile = {**sd, "meta.config": torch.frombuffer(bytearray(text.encode()), dtype=torch.uint8)}
+        with pytest.raises(DataError, match="episode_slots"):
+            greedy_policy(hostile)
+
+
 def test_check_finite_names_the_first_bad_tensor() -> None:
     learner = make()
     train(learner, 1)

@@ -96,10 +96,16 @@ class ReplayBuffer:
     """The rings above, and one ring [R, C, *shape] per `DerivedField` of `derived`."""
 
     FIELDS = ("state", "action", "reward", "next_state", "terminated", "steps", "slot")  # what checkpoints hold
+    # fields older files lack, and the value they meant: all 1-step (before n-step), slot 0 (before
+    # the slot was stored: read by no learner of then)
+    LEGACY = {"steps": 1.0, "slot": 0.0}
 
     def __init__(self, runs: int, capacity: int, state_dim: int, num_agents: int,
-                 device: str | torch.device = "cpu", derived: Mapping[str, DerivedField] | None = None) -> None:
+                 device: str | torch.device = "cpu", derived: Mapping[str, DerivedField] | None = None,
+                 required: Iterable[str] = ()) -> None:
+        """`required`: fields a loaded file must hold even where older files lack them (`LEGACY`)."""
         R, C, S, N = runs, capacity, state_dim, num_agents
+        self.legacy = {k: v for k, v in self.LEGACY.items() if k not in set(required)}
         self.runs, self.capacity, self.state_dim, self.num_agents = R, C, S, N
         self.device = torch.device(device)
         self.shapes = {"state": (S,), "action": (N, 2), "reward": (N,), "next_state": (S,), "terminated": (),
@@ -226,10 +232,8 @@ class ReplayBuffer:
             size, ptr = int(d[prefix + "size"]), int(d[prefix + "ptr"])
             for k, v in self.data.items():
                 src = d.pop(prefix + k, None)
-                if src is None and k == "steps":  # resume files from before n-step: all 1-step
-                    v[i, :size] = 1.0
-                    continue
-                if src is None and k == "slot":  # resume files from before time_input: read by no learner
+                if src is None and k in self.legacy:  # a file from before the field existed
+                    v[i, :size] = self.legacy[k]
                     continue
                 if src is None:
                     raise KeyError(prefix + k)
@@ -241,10 +245,8 @@ class ReplayBuffer:
         size = int(d[prefix + "size"])
         for k, v in self.data.items():
             v.zero_()
-            if k == "steps" and prefix + k not in d:  # resume files from before n-step: all 1-step
-                v[:, :size] = 1.0
-                continue
-            if k == "slot" and prefix + k not in d:  # from before time_input: read by no learner
+            if prefix + k not in d and k in self.legacy:  # a file from before the field existed
+                v[:, :size] = self.legacy[k]
                 continue
             v[:, :size] = d[prefix + k].to(self.device)
         self.ptr, self.size = int(d[prefix + "ptr"]), size

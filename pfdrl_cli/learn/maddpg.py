@@ -105,7 +105,8 @@ class StackedMaddpg:
         self.rule = algorithm(cfg.algo).rule()(cfg, self.R, self.N, dev)
         # what the input encoding wants precomputed per stored transition (ego: the user orders)
         self.buffer = ReplayBuffer(self.R, cfg.buffer_size, self.state_dim, self.N, dev,
-                                   derived=buffer_fields(cfg.obs_encoding, self.state_dim, self.N))
+                                   derived=buffer_fields(cfg.obs_encoding, self.state_dim, self.N),
+                                   required=("slot",) if self.time else ())
         self._window: list[tuple[np.ndarray, ...]] = []  # n-step: the last < n_step slots not yet stored
         self._noise: np.ndarray | None = None  # AR(1) exploration noise state [R, E, N, 2]
         self.keys = run_keys(torch.tensor(self.seeds, dtype=torch.int64)).to(dev)
@@ -176,7 +177,7 @@ class StackedMaddpg:
     def observe(self, state: np.ndarray, action: np.ndarray, reward: np.ndarray,
                 next_state: np.ndarray, terminated: np.ndarray, truncated: np.ndarray | None = None,
                 hover: np.ndarray | None = None, next_hover: np.ndarray | None = None,
-                slot: int = 0) -> None:
+                slot: int | None = None) -> None:
         """Store E transitions per run (shapes in the module doc); `terminated` is 0 on time limits.
         `slot` is the episode slot t of `state` (0-based; next_state's is t + 1), which the
         buffer keeps for time_input slot.
@@ -208,7 +209,9 @@ class StackedMaddpg:
             alive = 1.0 - np.asarray(terminated, dtype=np.float64)[..., None]
             phi, next_phi = np.asarray(hover) * scale, np.asarray(next_hover) * scale
             reward = np.asarray(reward, dtype=np.float64) + gamma * (alive * next_phi) - phi
-        slots = np.full(np.shape(terminated), slot, dtype=np.float32)  # [R, E]
+        if self.time and slot is None:
+            raise ValueError("time_input 'slot' needs the episode slot of state (observe(..., slot=t))")
+        slots = np.full(np.shape(terminated), slot or 0, dtype=np.float32)  # [R, E]
         if self.config.n_step == 1:
             self.buffer.add(state, action, reward, next_state, terminated, slot=slots)
             return
@@ -675,6 +678,9 @@ def _meta(sd: Mapping[str, Tensor]) -> dict[str, Any]:
     if not isinstance(fmt, int) or not 1 <= fmt <= CHECKPOINT_FORMAT:
         raise DataError(f"checkpoint format {fmt!r} was written by a newer pfdrl; this version reads "
                         f"formats 1 to {CHECKPOINT_FORMAT} (upgrade pfdrl)")
+    T = meta.get("episode_slots", 0)  # absent: from before time_input
+    if isinstance(T, bool) or not isinstance(T, int) or not 0 <= T <= 1_000_000:
+        raise DataError(f"checkpoint episode_slots {T!r} is not an episode length (an integer, 0 to 1000000)")
     return dict(meta)
 
 

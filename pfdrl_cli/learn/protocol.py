@@ -64,6 +64,7 @@ class Learner(Protocol):
     config: LearnerConfig
     R: int  # runs
     N: int  # agents per run
+    episode_slots: int  # T, which time_input slot measures the slot against (0: not given)
 
     @property
     def buffer(self) -> ReplayStore:
@@ -82,7 +83,7 @@ class Learner(Protocol):
 
     def observe(self, state: np.ndarray, action: np.ndarray, reward: np.ndarray, next_state: np.ndarray,
                 terminated: np.ndarray, truncated: np.ndarray | None = None, hover: np.ndarray | None = None,
-                next_hover: np.ndarray | None = None, slot: int = 0) -> None:
+                next_hover: np.ndarray | None = None, slot: int | None = None) -> None:
         """Store E transitions per run: [R, E, S], [R, E, N, 2], [R, E, N], [R, E, S], [R, E], [R, E];
         `slot`: the episode slot of `state`."""
 
