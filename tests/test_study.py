@@ -262,6 +262,8 @@ def test_a_larger_episodes_trains_finished_cells_on_as_a_fresh_run_of_that_budge
     ("room-probes/t95e600-moving-45", "moving-45", 0.044, (0.039, 0.048)),
     ("room-probes/t98-moving-45", "moving-45", 0.005, (-0.003, 0.014)),
     ("room-probes/t95-coverage-45", "coverage-45", -0.017, (-0.031, -0.002)),
+    ("room-probes/t98-coverage-45", "coverage-45", 0.075, (0.072, 0.077)),
+    ("room-probes/t95-wide-45", "wide-45", 0.018, (0.017, 0.019)),
     ("study-wide", "wide-45", 0.016, (0.016, 0.017)),
     ("study-coverage", "coverage-45", -0.009, (-0.021, 0.002)),
 ])
