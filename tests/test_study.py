@@ -260,6 +260,7 @@ def test_a_larger_episodes_trains_finished_cells_on_as_a_fresh_run_of_that_budge
     ("room-probes/g90-moving-45", "moving-45", -0.041, (-0.046, -0.038)),
     ("room-probes/t95-moving-45", "moving-45", 0.036, (0.033, 0.039)),
     ("room-probes/t95e600-moving-45", "moving-45", 0.044, (0.039, 0.048)),
+    ("room-probes/t95e900-moving-45", "moving-45", 0.019, (0.012, 0.028)),
     ("room-probes/t98-moving-45", "moving-45", 0.005, (-0.003, 0.014)),
     ("room-probes/t95-coverage-45", "coverage-45", -0.017, (-0.031, -0.002)),
     ("room-probes/t98-coverage-45", "coverage-45", 0.075, (0.072, 0.077)),
