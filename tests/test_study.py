@@ -265,6 +265,10 @@ def test_a_larger_episodes_trains_finished_cells_on_as_a_fresh_run_of_that_budge
     ("room-probes/t95-coverage-45", "coverage-45", -0.017, (-0.031, -0.002)),
     ("room-probes/t98-coverage-45", "coverage-45", 0.075, (0.072, 0.077)),
     ("room-probes/t95-wide-45", "wide-45", 0.018, (0.017, 0.019)),
+    ("room-probes/t98e600-moving-45", "moving-45", 0.030, (0.026, 0.034)),
+    ("room-probes/t98e600-coverage-45", "coverage-45", 0.076, (0.068, 0.083)),
+    ("room-probes/t98e900-moving-45", "moving-45", 0.025, (0.022, 0.030)),
+    ("room-probes/t98e900-coverage-45", "coverage-45", 0.002, (-0.110, 0.066)),
     ("study-wide", "wide-45", 0.016, (0.016, 0.017)),
     ("study-coverage", "coverage-45", -0.009, (-0.021, 0.002)),
 ])
