@@ -147,7 +147,7 @@ def learner_bytes(scenario: Any, learner: Any, runs: int) -> list[Need]:
     per_transition = 4 * (2 * S + 3 * N + 3) + (2 * N * M * order_item if learner.obs_encoding == "ego" else 0)
     replay = Need(f"replay buffer {runs} run(s) x buffer_size {learner.buffer_size} x {per_transition} B",
                   runs * int(learner.buffer_size) * per_transition)
-    extra = 1 if getattr(learner, "time_input", "none") == "slot" else 0  # t / T: one input more
+    extra = 1 if learner.time_input == "slot" else 0  # t / T: one input more
     params = _mlp_params((S + extra, *hidden, 2)) + _mlp_params((S + extra + 2 * N, *hidden, 1))
     nets = Need(f"networks hidden={','.join(map(str, hidden))} x {G} agents", 6 * 4 * G * params)
     widths = (S + extra + 2 * N, *hidden, 2)

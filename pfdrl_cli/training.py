@@ -765,9 +765,10 @@ def _check_resume_config(learner: Learner, sd: dict[str, Any], path: Path) -> No
     otherwise go on as a different learner on the same weights.
     """
     try:
-        raw = json.loads(bytes(sd["meta.config"].numpy().tobytes()).decode())["config"]
+        meta = json.loads(bytes(sd["meta.config"].numpy().tobytes()).decode())
+        raw = meta["config"]
     except (KeyError, TypeError, ValueError, RuntimeError, RecursionError):
-        raw = None
+        meta, raw = {}, None
     if not isinstance(raw, dict):
         raise DataError(f"{path}: holds no learner configuration (meta.config is missing or not JSON with a "
                         "'config' object)")
@@ -780,10 +781,7 @@ def _check_resume_config(learner: Learner, sd: dict[str, Any], path: Path) -> No
                          "own-first (written by pfdrl 0.1.0 before commit 02b2bc5); this version cannot resume it")
     current = learner.config.to_dict()
     if learner.config.time_input == "slot":  # its networks read t / T: T must be the one they trained with
-        try:
-            T = json.loads(bytes(sd["meta.config"].numpy().tobytes()).decode()).get("episode_slots")
-        except (KeyError, TypeError, ValueError, RuntimeError, RecursionError, AttributeError):
-            T = None
+        T = meta.get("episode_slots")  # meta holds a 'config' object here, so it is a dict
         if T != learner.episode_slots:
             raise DataError(f"{path}: its time-aware learner measured the slot against episodes of {T!r} slots, "
                             f"this scenario's have {learner.episode_slots}")
