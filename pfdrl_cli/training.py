@@ -264,7 +264,7 @@ def train(spec: TrainSpec, should_stop: Callable[[], bool] = lambda: False) -> I
             noise_std = cfg.noise_std(first)
             seeds = np.concatenate([r.next_env_seeds(E) for r in runs])
             obs = env.reset(env_seeds=seeds)
-            learner.begin_episode()
+            learner.begin_episode(first)
             state = env.state()
             hover = env.hover_reward() if cfg.shaping == "hover" else None  # eq 7 of hovering at s [R*E, N]
             for r, b in zip(runs, buffers, strict=True):

@@ -670,7 +670,7 @@ def test_correlated_noise_is_ar1_with_the_same_std_and_white_when_rho_is_zero() 
     n = np.stack(draws)  # [T, 1, E, N, 2]
     rho_hat = np.corrcoef(n[:-1].ravel(), n[1:].ravel())[0, 1]
     assert abs(rho_hat - 0.9) < 0.02 and abs(n.std() - 0.05) < 0.002 and abs(n[0].std() - 0.05) < 0.002
-    corr.begin_episode()
+    corr.begin_episode(0)
     fresh = corr.act(obs, 0.05, np.random.default_rng(0)) - mean
     assert abs(np.corrcoef(fresh.ravel(), n[-1].ravel())[0, 1]) < 0.05  # restarted
 

@@ -67,6 +67,10 @@ class LearnerConfig:
     noise_std_start: float = knob(0.3, "Gaussian exploration noise std at episode 0 (action units).", absent=0.3)
     noise_std_end: float = knob(0.05, "Exploration noise std after the decay.", absent=0.05)
     noise_decay_episodes: int = knob(300, "Episodes of linear noise decay.", absent=300)
+    lr_decay_episodes: int = knob(0, "Episodes of linear decay of both Adam step sizes to lr_end_ratio times their "
+                                  "value, then constant; 0 = constant step sizes.", absent=0)
+    lr_end_ratio: float = knob(0.1, "Step sizes after the decay, as a fraction of lr_actor and lr_critic, in [0, 1].",
+                               absent=0.1)
     noise_corr: float = knob(0.0, "Slot-to-slot correlation rho of the exploration noise, in [0, 1): AR(1) "
                              "n_t = rho n_(t-1) + sqrt(1 - rho^2) eps_t, same std; 0 = white.", absent=0.0)
     warmup_steps: int = knob(1000, "Env steps of uniform random actions before learning starts.", absent=1000)
@@ -148,12 +152,12 @@ class LearnerConfig:
             if getattr(self, name) <= 0:
                 _bad(name, getattr(self, name), "> 0")
         for name in ("grad_clip", "actor_reg", "noise_std_start", "noise_std_end", "warmup_steps", "apf_lr",
-                     "prox_mu", "shaping_horizon"):
+                     "prox_mu", "shaping_horizon", "lr_decay_episodes"):
             if getattr(self, name) < 0:
                 _bad(name, getattr(self, name), ">= 0")
         if not 0.0 <= self.noise_corr < 1.0:
             _bad("noise_corr", self.noise_corr, "in [0, 1)")
-        for name in ("gamma", "tau", "alpha", "alpha_init"):
+        for name in ("gamma", "tau", "alpha", "alpha_init", "lr_end_ratio"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 _bad(name, getattr(self, name), "in [0, 1]")
         if not 0.0 <= self.shaping_discount < 1.0:
@@ -187,6 +191,14 @@ class LearnerConfig:
         """Exploration std for a 0-based training episode: linear decay, then constant."""
         frac = min(max(episode, 0) / self.noise_decay_episodes, 1.0)
         return self.noise_std_start + (self.noise_std_end - self.noise_std_start) * frac
+
+    def lr_scale(self, episode: int) -> float:
+        """The factor on lr_actor and lr_critic in a 0-based training episode: linear from 1 to
+        lr_end_ratio over lr_decay_episodes, then constant (1 throughout when lr_decay_episodes is 0)."""
+        if self.lr_decay_episodes == 0:
+            return 1.0
+        frac = min(max(episode, 0) / self.lr_decay_episodes, 1.0)
+        return (1.0 - frac) + frac * self.lr_end_ratio
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

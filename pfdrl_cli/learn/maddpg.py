@@ -164,11 +164,17 @@ class StackedMaddpg:
             act = act + extra
         return np.clip(act, -1.0, 1.0).astype(np.float32)
 
-    def begin_episode(self) -> None:
-        """Restart the AR(1) exploration noise (a new episode starts from a fresh draw)."""
+    def begin_episode(self, episode: int) -> None:
+        """Start 0-based training episode `episode` (the first of the E stepped together): restart
+        the AR(1) exploration noise (a fresh draw) and set both Adam step sizes to the schedule's
+        value for it (`LearnerConfig.lr_scale`), so a resumed run continues the schedule exactly."""
         if self._window:
             raise ValueError("n-step transitions are still pending: pass truncated= on an episode's last slot")
         self._noise = None
+        scale = self.config.lr_scale(episode)
+        actor_group, critic_group = self.optimizer.param_groups
+        actor_group["lr"] = self.config.lr_actor * scale
+        critic_group["lr"] = self.config.lr_critic * scale
 
     def warming_up(self, env_steps: int) -> bool:
         """True while actions should be uniform random (before `warmup_steps` env steps)."""

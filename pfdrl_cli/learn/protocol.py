@@ -70,8 +70,9 @@ class Learner(Protocol):
     def buffer(self) -> ReplayStore:
         """The replay buffer (checkpoints hold its fields per run)."""
 
-    def begin_episode(self) -> None:
-        """Called before each episode's first `act`."""
+    def begin_episode(self, episode: int) -> None:
+        """Called before each training episode's first `act`, with its 0-based index (the first of
+        the E episodes stepped together); schedules that follow the episode read it here."""
 
     def warming_up(self, env_steps: int) -> bool:
         """True while actions should be uniform random."""
