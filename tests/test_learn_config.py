@@ -74,6 +74,27 @@ def test_noise_decays_linearly_per_episode() -> None:
     assert c.noise_std(10) == c.noise_std(1000) == pytest.approx(0.1)
 
 
+def test_step_sizes_decay_linearly_per_episode_to_their_end_ratio() -> None:
+    c = LearnerConfig(lr_decay_episodes=8, lr_end_ratio=0.2)
+    assert c.lr_scale(0) == 1.0
+    assert c.lr_scale(2) == pytest.approx(0.8)  # 1 - 2/8 * (1 - 0.2)
+    assert c.lr_scale(4) == pytest.approx(0.6)
+    assert c.lr_scale(8) == c.lr_scale(10_000) == 0.2  # exactly the end ratio, then constant
+    assert [LearnerConfig().lr_scale(e) for e in (0, 300, 10_000)] == [1.0, 1.0, 1.0]  # off by default
+
+
+@pytest.mark.parametrize(("options", "needle"), [
+    ({"lr_decay_episodes": -1}, "lr_decay_episodes must be >= 0"),
+    ({"lr_decay_episodes": 2.5}, "lr_decay_episodes must be an integer"),
+    ({"lr_end_ratio": 1.5}, "lr_end_ratio must be in [0, 1]"),
+    ({"lr_end_ratio": -0.1}, "lr_end_ratio must be in [0, 1]"),
+])
+def test_bad_step_size_schedules_are_refused_in_one_line(options: dict, needle: str) -> None:
+    with pytest.raises(UsageError) as e:
+        LearnerConfig(**options)
+    assert needle in str(e.value) and "\n" not in str(e.value)
+
+
 def test_config_module_does_not_import_torch() -> None:
     import subprocess
     import sys

@@ -675,6 +675,21 @@ def test_correlated_noise_is_ar1_with_the_same_std_and_white_when_rho_is_zero() 
     assert abs(np.corrcoef(fresh.ravel(), n[-1].ravel())[0, 1]) < 0.05  # restarted
 
 
+def test_begin_episode_sets_the_scheduled_step_sizes_and_an_update_takes_them() -> None:
+    """At episode 6 of a 4-episode decay to 0.5 both Adam step sizes are halved: an update round
+    then equals one of a learner built with half the step sizes, bit for bit (halving is exact)."""
+    sched = make(fill=300, lr_actor=1e-4, lr_critic=1e-3, lr_decay_episodes=4, lr_end_ratio=0.5)
+    sched.begin_episode(1)
+    assert [g["lr"] for g in sched.optimizer.param_groups] == pytest.approx([0.875e-4, 0.875e-3])
+    sched.begin_episode(6)
+    half = make(fill=300, lr_actor=0.5e-4, lr_critic=0.5e-3)
+    full = make(fill=300, lr_actor=1e-4, lr_critic=1e-3)
+    for learner in (sched, half, full):
+        assert learner.maybe_update(8) is not None
+    assert torch.equal(sched.actor.flat, half.actor.flat) and torch.equal(sched.critic.flat, half.critic.flat)
+    assert not torch.equal(sched.actor.flat, full.actor.flat)
+
+
 def test_ego_gradient_steps_with_stored_orders_equal_sorting_at_sample_time() -> None:
     """The buffer's store-time sort is only a saving: dropping the stored orders (the encoding
     sorts each sampled state again) gives the same parameters bit for bit."""

@@ -54,7 +54,7 @@ def test_same_seed_same_curve_different_seed_differs(tmp_path: Path, capsys):
     assert not np.array_equal(a, c)
 
 
-@pytest.mark.parametrize("extra", [[], ["--time-input", "slot"]])
+@pytest.mark.parametrize("extra", [[], ["--time-input", "slot"], ["--lr-decay-episodes", "10"]])
 def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path: Path, capsys, extra: list[str]):
     from safetensors import safe_open
 
