@@ -66,9 +66,10 @@ def test_reset_infos_have_the_step_infos_keys_and_types():
     *_, step_infos = env.step(_zero(env))
     assert set(reset_infos) == set(step_infos) == set(env.possible_agents)
     for a in env.possible_agents:
-        assert reset_infos[a].keys() == step_infos[a].keys() == {"rate_bps", "violations"}
+        assert reset_infos[a].keys() == step_infos[a].keys() == {"rate_bps", "violations", "slot"}
         assert [type(v) for v in reset_infos[a].values()] == [type(v) for v in step_infos[a].values()]
-        assert reset_infos[a] == {"rate_bps": 0.0, "violations": 0}  # before the first slot
+        assert reset_infos[a] == {"rate_bps": 0.0, "violations": 0, "slot": 0}  # before the first slot
+        assert step_infos[a]["slot"] == 1
     assert sum(i["rate_bps"] for i in step_infos.values()) > 0
 
 
@@ -144,3 +145,37 @@ def test_a_non_finite_action_is_refused_and_changes_nothing(bad):
     assert all(np.isfinite(o).all() for o in obs.values())
     with pytest.raises(ValueError, match="must have 2 values"):
         env.step({"uav_0": np.zeros(3, np.float32)})
+
+
+def test_a_time_aware_policy_driven_by_infos_slot_earns_what_pfdrl_evaluate_logs(tmp_path):
+    """infos["slot"] is the t a `time_input slot` actor takes: world 0 of the standard worlds played
+    through the adapter with greedy_policy(obs, slot) earns the run's logged evaluation, per UAV."""
+    from pfdrl_cli.cli import main
+    from pfdrl_cli.learn.maddpg import greedy_policy
+    from pfdrl_cli.record import open_log
+    from pfdrl_cli.rollout import EVAL_SEED
+
+    run = tmp_path / "run"  # shield off: the adapter applies the actions as given, so must the rollout
+    assert main(["train", "--scenario", "smoke", "--preset", "smoke", "--episodes", "3", "--eval-every", "3",
+                 "--eval-worlds", "1", "--time-input", "slot", "--shield", "off", "--record", "summary",
+                 "--out", str(run)]) == 0
+    log = open_log(run)
+    logged = next(e for e in log.evaluations() if e["trained_episodes"] == 3)
+    import torch
+
+    arrays, _ = log.load_checkpoint("ep3")
+    policy = greedy_policy({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()})
+    env = parallel_env("smoke", seed=EVAL_SEED)  # the stream of run seed EVAL_SEED: world 0 first
+    obs, infos = env.reset()
+    total = np.zeros(env.scenario.num_uavs)
+    slots = []
+    while env.agents:
+        t = infos["uav_0"]["slot"]
+        slots.append(t)
+        act = policy(np.stack([obs[a] for a in env.possible_agents])[None], t)[0]
+        obs, rewards, _, _, infos = env.step({a: act[n] for n, a in enumerate(env.possible_agents)})
+        total += [rewards[a] for a in env.possible_agents]
+    assert slots == list(range(env.scenario.episode_slots))
+    np.testing.assert_allclose(total, logged["return"], rtol=1e-12)
+    wrong = policy(np.stack([obs[a] for a in env.possible_agents])[None], 0)  # the slot changes the action
+    assert not np.array_equal(wrong, policy(np.stack([obs[a] for a in env.possible_agents])[None], 15))

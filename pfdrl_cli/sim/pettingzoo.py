@@ -7,8 +7,9 @@ Agents are "uav_0" ... "uav_{N-1}"; observations are o_n (section III-A-1), floa
 actions are (dx, dy), float32 in [-1, 1]^2 (clipped to the unit disc); `state()` is the critics'
 global state, float32 in [-1, 1]. The time limit (`episode_slots`, alias `max_cycles`) is reported
 as truncation, never termination. `infos[agent]` holds `rate_bps` (R_n(t), eq 3; 0.0 at reset,
-before any slot) and `violations` (constraints 6b-6e broken in the slot; 0 at reset), the same
-keys at reset and at step.
+before any slot), `violations` (constraints 6b-6e broken in the slot; 0 at reset) and `slot`
+(the 0-based slot t the returned observations are for: 0 at reset, t after t steps; what a
+time-aware policy such as a `time_input slot` learner's acts on), the same keys at reset and at step.
 
 Seeding: `reset(seed=s)` (or `parallel_env(seed=s)`) starts the episode stream of run seed `s`,
 exactly the worlds `UavMecEnv(scenario, 1, seed=s).reset()` draws one after another, and later
@@ -84,7 +85,9 @@ class UavMecParallelEnv(ParallelEnv):
 
     def _infos(self) -> dict[str, dict[str, Any]]:
         rate, viol = self._last_info["rate_bps"], self._last_info["violations"]
-        return {a: {"rate_bps": float(rate[n]), "violations": int(viol[n])} for n, a in enumerate(self.possible_agents)}
+        slot = int(self._env.t)  # the slot the observations returned with these infos are for
+        return {a: {"rate_bps": float(rate[n]), "violations": int(viol[n]), "slot": slot}
+                for n, a in enumerate(self.possible_agents)}
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is not None:
