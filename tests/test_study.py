@@ -269,6 +269,10 @@ def test_a_larger_episodes_trains_finished_cells_on_as_a_fresh_run_of_that_budge
     ("room-probes/t98e600-coverage-45", "coverage-45", 0.076, (0.068, 0.083)),
     ("room-probes/t98e900-moving-45", "moving-45", 0.025, (0.022, 0.030)),
     ("room-probes/t98e900-coverage-45", "coverage-45", 0.002, (-0.110, 0.066)),
+    ("room-probes/t95e600-coverage-45", "coverage-45", 0.005, (-0.003, 0.012)),
+    ("room-probes/t95d600-moving-45", "moving-45", 0.042, (0.034, 0.050)),
+    ("room-probes/t95d600e900-moving-45", "moving-45", 0.036, (0.030, 0.041)),
+    ("room-probes/t98d600-coverage-45", "coverage-45", 0.072, (0.056, 0.085)),
     ("study-wide", "wide-45", 0.016, (0.016, 0.017)),
     ("study-coverage", "coverage-45", -0.009, (-0.021, 0.002)),
 ])
