@@ -156,14 +156,14 @@ def test_a_time_aware_policy_driven_by_infos_slot_earns_what_pfdrl_evaluate_logs
     from pfdrl_cli.rollout import EVAL_SEED
 
     run = tmp_path / "run"  # shield off: the adapter applies the actions as given, so must the rollout
-    assert main(["train", "--scenario", "smoke", "--preset", "smoke", "--episodes", "3", "--eval-every", "3",
+    assert main(["train", "--scenario", "smoke", "--preset", "smoke", "--episodes", "6", "--eval-every", "6",
                  "--eval-worlds", "1", "--time-input", "slot", "--shield", "off", "--record", "summary",
                  "--out", str(run)]) == 0
     log = open_log(run)
-    logged = next(e for e in log.evaluations() if e["trained_episodes"] == 3)
+    logged = next(e for e in log.evaluations() if e["trained_episodes"] == 6)
     import torch
 
-    arrays, _ = log.load_checkpoint("ep3")
+    arrays, _ = log.load_checkpoint("ep6")
     policy = greedy_policy({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()})
     env = parallel_env("smoke", seed=EVAL_SEED)  # the stream of run seed EVAL_SEED: world 0 first
     obs, infos = env.reset()
@@ -176,6 +176,7 @@ def test_a_time_aware_policy_driven_by_infos_slot_earns_what_pfdrl_evaluate_logs
         obs, rewards, _, _, infos = env.step({a: act[n] for n, a in enumerate(env.possible_agents)})
         total += [rewards[a] for a in env.possible_agents]
     assert slots == list(range(env.scenario.episode_slots))
+    assert all(i["slot"] == env.scenario.episode_slots for i in infos.values())  # the final observations
     np.testing.assert_allclose(total, logged["return"], rtol=1e-12)
     wrong = policy(np.stack([obs[a] for a in env.possible_agents])[None], 0)  # the slot changes the action
     assert not np.array_equal(wrong, policy(np.stack([obs[a] for a in env.possible_agents])[None], 15))

@@ -74,6 +74,20 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path: Path, caps
     assert np.array_equal(_returns(full), _returns(part))
 
 
+def test_the_step_size_schedule_changes_training_only_where_it_scales(tmp_path: Path, capsys):
+    """An end ratio of 1 is constant step sizes, bit for bit; a decay to 0.1 trains differently once
+    updates start (the smoke preset's 100-step warm-up fills episodes 0-4 of 20 slots)."""
+    runs = {"none": [], "ratio1": ["--lr-decay-episodes", "4", "--lr-end-ratio", "1.0"],
+            "decay": ["--lr-decay-episodes", "4", "--lr-end-ratio", "0.1"]}
+    for name, extra in runs.items():
+        assert _train(capsys, "--episodes", "8", "--checkpoint-every", "0", "--out", str(tmp_path / name),
+                      *extra)[0] == 0
+    none, ratio1, decay = (_returns(tmp_path / n) for n in runs)
+    assert np.array_equal(none, ratio1)
+    assert np.array_equal(none[:5], decay[:5])  # the warm-up: no update yet
+    assert not np.array_equal(none[5:], decay[5:])
+
+
 def test_resume_keeps_the_runs_record_mode_unless_record_is_given(tmp_path: Path, capsys):
     from mcap.reader import make_reader
 

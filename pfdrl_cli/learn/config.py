@@ -69,7 +69,8 @@ class LearnerConfig:
     noise_decay_episodes: int = knob(300, "Episodes of linear noise decay.", absent=300)
     lr_decay_episodes: int = knob(0, "Episodes of linear decay of both Adam step sizes to lr_end_ratio times their "
                                   "value, then constant; 0 = constant step sizes.", absent=0)
-    lr_end_ratio: float = knob(0.1, "Step sizes after the decay, as a fraction of lr_actor and lr_critic, in [0, 1].",
+    lr_end_ratio: float = knob(0.1, "Step sizes after the decay, as a fraction of lr_actor and lr_critic, in [0, 1] "
+                               "(read only with lr_decay_episodes > 0).",
                                absent=0.1)
     noise_corr: float = knob(0.0, "Slot-to-slot correlation rho of the exploration noise, in [0, 1): AR(1) "
                              "n_t = rho n_(t-1) + sqrt(1 - rho^2) eps_t, same std; 0 = white.", absent=0.0)

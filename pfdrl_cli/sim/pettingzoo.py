@@ -8,7 +8,8 @@ actions are (dx, dy), float32 in [-1, 1]^2 (clipped to the unit disc); `state()`
 global state, float32 in [-1, 1]. The time limit (`episode_slots`, alias `max_cycles`) is reported
 as truncation, never termination. `infos[agent]` holds `rate_bps` (R_n(t), eq 3; 0.0 at reset,
 before any slot), `violations` (constraints 6b-6e broken in the slot; 0 at reset) and `slot`
-(the 0-based slot t the returned observations are for: 0 at reset, t after t steps; what a
+(the 0-based slot t the returned observations are for: 0 at reset, t after t steps, so
+`episode_slots` with the final, truncated observations, for which no action is asked; what a
 time-aware policy such as a `time_input slot` learner's acts on), the same keys at reset and at step.
 
 Seeding: `reset(seed=s)` (or `parallel_env(seed=s)`) starts the episode stream of run seed `s`,
