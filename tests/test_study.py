@@ -273,6 +273,7 @@ def test_a_larger_episodes_trains_finished_cells_on_as_a_fresh_run_of_that_budge
     ("room-probes/t95d600-moving-45", "moving-45", 0.042, (0.034, 0.050)),
     ("room-probes/t95d600e900-moving-45", "moving-45", 0.036, (0.030, 0.041)),
     ("room-probes/t98d600-coverage-45", "coverage-45", 0.072, (0.056, 0.085)),
+    ("room-probes/t98d600e900-coverage-45", "coverage-45", 0.070, (0.065, 0.075)),
     ("study-wide", "wide-45", 0.016, (0.016, 0.017)),
     ("study-coverage", "coverage-45", -0.009, (-0.021, 0.002)),
 ])
