@@ -25,7 +25,7 @@ def test_supersuit_vector_env_of_unseeded_copies_differs_and_seeded_is_exact():
     assert not np.array_equal(starts[0], starts[1]) and not np.array_equal(starts[1], starts[2])
     obs, rew, term, trunc, infos = venv.step(np.zeros((3 * N, 2), np.float32))
     assert rew.shape == (3 * N,) and not term.any() and not trunc.any()
-    assert infos[0].keys() == {"rate_bps", "violations"}
+    assert infos[0].keys() == {"rate_bps", "violations", "slot"} and infos[0]["slot"] == 1
     a, _ = venv.reset(seed=5)
     b, _ = venv.reset(seed=5)
     np.testing.assert_array_equal(a, b)
@@ -44,7 +44,7 @@ def test_skrl_pettingzoo_wrapper_trains_ippo(tmp_path):
     env = wrap_env(parallel_env("smoke", seed=0), wrapper="pettingzoo")
     obs, infos = env.reset()
     agents = env.possible_agents
-    assert agents == ["uav_0", "uav_1"] and infos["uav_0"] == {"rate_bps": 0.0, "violations": 0}
+    assert agents == ["uav_0", "uav_1"] and infos["uav_0"] == {"rate_bps": 0.0, "violations": 0, "slot": 0}
     assert all(o.dtype == torch.float32 and o.shape == (1, 16) for o in obs.values())
     assert all(s.dtype == torch.float32 and s.shape == (1, 16) for s in env.state().values())
 
@@ -88,7 +88,9 @@ def test_torchrl_pettingzoo_wrapper_passes_check_env_specs_and_feeds_float32_net
     assert not td["next", "terminated"].any()
     for key in (("uav", "observation"), "state"):
         assert td[key].dtype == torch.float32, key
-    assert set(td["uav", "info"].keys()) == {"rate_bps", "violations"}  # kept from reset on
+    assert set(td["uav", "info"].keys()) == {"rate_bps", "violations", "slot"}  # kept from reset on
+    slots = td["uav", "info", "slot"][:, 0].tolist()  # the slot each observation is for, as TorchRL keeps it
+    assert slots == list(range(20)) and td["next", "uav", "info", "slot"][:, 0].tolist() == list(range(1, 21))
     assert (td["next", "uav", "info", "rate_bps"] > 0).all()
     net = torch.nn.Linear(16, 2)  # a default float32 layer, no DoubleToFloat transform
     assert net(td["uav", "observation"]).shape == (20, 2, 2)
